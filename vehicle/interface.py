@@ -1,0 +1,236 @@
+"""The vehicle's small interface: commands in, snapshots and events out.
+
+Everything outside ``vehicle/`` (MAVLink, zenoh, logs, tools) talks to the
+aircraft only through these types. They are frozen and carry their frame and
+unit in their names; a value the vehicle cannot use is rejected by the vehicle
+(one code path for every bridge), answered with a :class:`CommandResult` that
+says why.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+
+class FlightMode(enum.Enum):
+    """Flight modes with PX4's custom-mode numbers: value = (main_mode, sub_mode).
+
+    PX4 packs them into HEARTBEAT.custom_mode as main << 16 | sub << 24.
+    """
+
+    POSCTL = (3, 0)      # position control; with no sticks it holds position
+    OFFBOARD = (6, 0)    # follows external setpoints
+    TAKEOFF = (4, 2)     # AUTO.TAKEOFF
+    HOLD = (4, 3)        # AUTO.LOITER ("Hold" in QGroundControl)
+    RTL = (4, 5)         # AUTO.RTL
+    LAND = (4, 6)        # AUTO.LAND
+
+    @property
+    def px4_custom_mode(self) -> int:
+        main, sub = self.value
+        return (main << 16) | (sub << 24)
+
+    @classmethod
+    def from_px4(cls, main_mode: int, sub_mode: int = 0) -> FlightMode | None:
+        """The mode for PX4's (main, sub) numbers, or None if we do not fly it.
+
+        PX4 accepts AUTO with sub mode 0 as "keep the current auto mode"; we read
+        it as HOLD. POSCTL sub modes (orbit, slow) are read as POSCTL.
+        """
+        if main_mode == 3:
+            return cls.POSCTL
+        if main_mode == 4 and sub_mode == 0:
+            return cls.HOLD
+        for mode in cls:
+            if mode.value == (main_mode, sub_mode):
+                return mode
+        return None
+
+    @classmethod
+    def from_custom_mode(cls, custom_mode: int) -> FlightMode | None:
+        return cls.from_px4((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
+
+
+class LandedState(enum.IntEnum):
+    """Same numbers as MAVLink's MAV_LANDED_STATE."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Result(enum.IntEnum):
+    """Same numbers as MAVLink's MAV_RESULT, so bridges map them one to one."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+
+
+@dataclass(frozen=True, slots=True)
+class CommandResult:
+    result: Result
+    reason: str = ""
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == Result.ACCEPTED
+
+
+class Severity(enum.IntEnum):
+    """Same numbers as MAVLink's MAV_SEVERITY."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+    DEBUG = 7
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """Something the vehicle wants the operator to read (STATUSTEXT, logs)."""
+
+    time_s: float
+    severity: Severity
+    text: str
+
+
+class SetpointFrame(enum.Enum):
+    LOCAL_NED = "local_ned"   # x north, y east, z down, origin at home
+    BODY_NED = "body_ned"     # axes yawed with the vehicle (PX4's BODY_NED); z down
+
+
+Axis3 = tuple[float | None, float | None, float | None]
+NONE3: Axis3 = (None, None, None)
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """An external setpoint (OFFBOARD). None means "this axis is not commanded".
+
+    Per axis, a position wins over a velocity (the velocity then feeds forward);
+    an axis with neither holds. For BODY_NED, position is an offset from the
+    vehicle's position at receipt, and velocity is rotated by the yaw at receipt.
+    Yaw and yaw rate: a yaw angle is tracked; a yaw rate alone turns at that
+    rate; neither keeps the heading.
+    """
+
+    frame: SetpointFrame = SetpointFrame.LOCAL_NED
+    position_m: Axis3 = NONE3
+    velocity_mps: Axis3 = NONE3
+    yaw_rad: float | None = None
+    yaw_rate_radps: float | None = None
+
+
+# ---- commands: what a bridge turns MAVLink or zenoh messages into -------------
+
+
+@dataclass(frozen=True, slots=True)
+class Arm:
+    force: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Disarm:
+    force: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Takeoff:
+    """Climb to altitude_m above home (positive up); None: the MIS_TAKEOFF_ALT parameter."""
+
+    altitude_m: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Land:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class ReturnToLaunch:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class SetMode:
+    mode: FlightMode
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointCommand:
+    setpoint: Setpoint
+
+
+Command = Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand
+
+
+# ---- what comes out ----------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Battery:
+    voltage_v: float
+    current_a: float
+    consumed_mah: float
+    remaining: float          # 0..1
+
+
+@dataclass(frozen=True, slots=True)
+class Counters:
+    """Monotonic counts of what the vehicle refused (bridges add their own)."""
+
+    commands_rejected: int = 0
+    setpoints_rejected: int = 0
+    physics_steps: int = 0
+    control_steps: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """The vehicle at one instant of simulated time. Telemetry, logs and zenoh
+    serialize this and nothing else."""
+
+    time_s: float                                  # simulated time since boot
+    position_ned_m: tuple[float, float, float]
+    velocity_ned_mps: tuple[float, float, float]
+    acceleration_ned_mps2: tuple[float, float, float]
+    q_wxyz: tuple[float, float, float, float]      # body FRD -> local NED
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    omega_frd_radps: tuple[float, float, float]    # body rates p, q, r
+    rotor_speed_radps: tuple[float, float, float, float]   # motors 1 front, 2 right, 3 rear, 4 left
+    motor_voltage_v: tuple[float, float, float, float]
+    motor_output: tuple[float, float, float, float]         # 0..1 of the maximum rotor speed
+    thrust_n: float                                # u1 commanded by the controller
+    torque_nm: tuple[float, float, float]          # l*u2, l*u3, u4 commanded
+    armed: bool
+    mode: FlightMode
+    landed_state: LandedState
+    battery: Battery
+    setpoint: Setpoint | None                      # the active OFFBOARD setpoint, if any
+    counters: Counters = field(default_factory=Counters)
+
+    @property
+    def time_boot_ms(self) -> int:
+        return int(self.time_s * 1000.0 + 1e-6)
+
+    @property
+    def time_usec(self) -> int:
+        return int(self.time_s * 1e6 + 0.5)
+
+    @property
+    def altitude_m(self) -> float:
+        """Height above home, positive up."""
+        return -self.position_ned_m[2]

@@ -1,0 +1,144 @@
+"""Tunable parameters: controller gains and poles, limits, timeouts.
+
+Names follow PX4 where PX4 has the same quantity (so QGroundControl users find
+MIS_TAKEOFF_ALT, COM_OF_LOSS_T, MPC_TILTMAX_AIR where they expect them); the
+paper's own gains and poles carry the prefix MQ_. Units are PX4's where PX4 has
+the parameter (degrees for angles, as in PX4), SI otherwise. Values are
+checked against their range when set; the controller reads them through
+:meth:`ParameterStore.values`, a frozen copy rebuilt only when something changes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+class ParameterError(ValueError):
+    """A parameter name is unknown or a value is out of its range."""
+
+
+@dataclass(frozen=True, slots=True)
+class ParamDef:
+    name: str            # at most 16 characters (MAVLink param_id)
+    default: float
+    minimum: float
+    maximum: float
+    unit: str
+    description: str
+    integer: bool = False
+
+
+PARAMS: tuple[ParamDef, ...] = (
+    # -- the paper's altitude law (Eqs. 23-24) --
+    ParamDef("MQ_ALT_KP", 3.98, 0.01, 100.0, "N/m", "altitude PD proportional gain Kp (paper: 3.98)"),
+    ParamDef("MQ_ALT_KD", 1.96, 0.0, 100.0, "N/(m/s)", "altitude PD derivative gain Kd (paper: 1.96)"),
+    # -- velocity error -> desired roll/pitch (Eqs. 25-28) --
+    ParamDef("MQ_VEL_K1", 1.8, 0.01, 20.0, "1/s", "north velocity-error gain K1 (desired accel per m/s)"),
+    ParamDef("MQ_VEL_K2", 1.8, 0.01, 20.0, "1/s", "east velocity-error gain K2 (desired accel per m/s)"),
+    # -- attitude pole placement on the decoupled double integrators (Eq. 34) --
+    ParamDef("MQ_RP_POLE1", -5.0, -100.0, -0.01, "1/s", "roll/pitch closed-loop pole 1 (real, negative)"),
+    ParamDef("MQ_RP_POLE2", -5.0, -100.0, -0.01, "1/s", "roll/pitch closed-loop pole 2 (real, negative)"),
+    ParamDef("MQ_YAW_POLE1", -2.5, -100.0, -0.01, "1/s", "yaw closed-loop pole 1 (real, negative)"),
+    ParamDef("MQ_YAW_POLE2", -2.5, -100.0, -0.01, "1/s", "yaw closed-loop pole 2 (real, negative)"),
+    # -- position hold outer loop --
+    ParamDef("MPC_XY_P", 0.95, 0.0, 10.0, "1/s", "horizontal position error -> velocity gain"),
+    ParamDef("MQ_Z_P", 1.0, 0.0, 10.0, "1/s", "vertical position error -> velocity gain (HOLD, OFFBOARD position)"),
+    # -- limits --
+    ParamDef("MPC_TILTMAX_AIR", 35.0, 5.0, 70.0, "deg", "maximum tilt in flight"),
+    ParamDef("MPC_XY_VEL_MAX", 12.0, 0.1, 20.0, "m/s", "maximum horizontal speed; faster setpoints are rejected"),
+    ParamDef("MPC_Z_VEL_MAX_UP", 3.0, 0.1, 8.0, "m/s", "maximum climb rate; faster setpoints are rejected"),
+    ParamDef("MPC_Z_VEL_MAX_DN", 1.5, 0.1, 4.0, "m/s", "maximum descent rate; faster setpoints are rejected"),
+    ParamDef("MPC_XY_CRUISE", 5.0, 0.1, 20.0, "m/s", "horizontal speed of RTL and position moves"),
+    ParamDef("MC_YAWRATE_MAX", 200.0, 5.0, 1800.0, "deg/s", "maximum yaw rate; faster setpoints are rejected"),
+    ParamDef("MPC_YAWRAUTO_MAX", 45.0, 5.0, 360.0, "deg/s", "yaw rate used to turn to a yaw setpoint"),
+    ParamDef("MQ_POS_MAX", 1000.0, 1.0, 100000.0, "m", "largest horizontal distance from home a setpoint may ask"),
+    ParamDef("MQ_ALT_MAX", 500.0, 1.0, 10000.0, "m", "highest altitude above home a setpoint may ask"),
+    # -- modes and failsafes --
+    ParamDef("MIS_TAKEOFF_ALT", 2.5, 0.5, 100.0, "m", "default takeoff altitude above home"),
+    ParamDef("MPC_TKO_SPEED", 1.5, 0.1, 5.0, "m/s", "takeoff climb rate"),
+    ParamDef("MPC_LAND_SPEED", 0.7, 0.1, 3.0, "m/s", "landing descent rate"),
+    ParamDef("RTL_RETURN_ALT", 30.0, 0.5, 500.0, "m", "return altitude above home"),
+    ParamDef("COM_OF_LOSS_T", 1.0, 0.1, 60.0, "s", "offboard setpoint loss timeout -> HOLD"),
+    ParamDef("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "disarm this long after landing (-1: never)"),
+    ParamDef("COM_DISARM_PRFLT", 10.0, -1.0, 60.0, "s", "disarm if armed on the ground without takeoff (-1: never)"),
+)
+
+_BY_NAME = {p.name: p for p in PARAMS}
+assert all(len(p.name) <= 16 for p in PARAMS)
+
+
+@dataclass(frozen=True, slots=True)
+class ParamValues:
+    """A frozen view of every parameter: attribute per parameter, SI-converted helpers."""
+
+    raw: dict[str, float]
+
+    def __getitem__(self, name: str) -> float:
+        return self.raw[name]
+
+    @property
+    def tilt_max_rad(self) -> float:
+        return math.radians(self.raw["MPC_TILTMAX_AIR"])
+
+    @property
+    def yaw_rate_max_radps(self) -> float:
+        return math.radians(self.raw["MC_YAWRATE_MAX"])
+
+    @property
+    def yaw_rate_auto_radps(self) -> float:
+        return math.radians(self.raw["MPC_YAWRAUTO_MAX"])
+
+
+class ParameterStore:
+    """Named, range-checked tunables in a fixed order (MAVLink param_index)."""
+
+    def __init__(self, overrides: dict[str, float] | None = None) -> None:
+        self._values = {p.name: p.default for p in PARAMS}
+        self._frozen: ParamValues | None = None
+        for name, value in (overrides or {}).items():
+            self.set(name, value)
+
+    @staticmethod
+    def definitions() -> tuple[ParamDef, ...]:
+        return PARAMS
+
+    @staticmethod
+    def definition(name: str) -> ParamDef:
+        try:
+            return _BY_NAME[name]
+        except KeyError:
+            raise ParameterError(f"unknown parameter {name!r}") from None
+
+    def names(self) -> list[str]:
+        return [p.name for p in PARAMS]
+
+    def index(self, name: str) -> int:
+        self.definition(name)
+        return self.names().index(name)
+
+    def get(self, name: str) -> float:
+        self.definition(name)
+        return self._values[name]
+
+    def set(self, name: str, value: float) -> float:
+        """Set a parameter; return the stored value. Raises ParameterError if refused."""
+        p = self.definition(name)
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise ParameterError(f"{name}: not a number: {value!r}") from None
+        if not math.isfinite(value):
+            raise ParameterError(f"{name}: must be finite, got {value}")
+        if p.integer:
+            value = float(round(value))
+        if not p.minimum <= value <= p.maximum:
+            raise ParameterError(f"{name}: {value:g} is outside [{p.minimum:g}, {p.maximum:g}] {p.unit}")
+        self._values[name] = value
+        self._frozen = None
+        return value
+
+    def values(self) -> ParamValues:
+        if self._frozen is None:
+            self._frozen = ParamValues(dict(self._values))
+        return self._frozen
