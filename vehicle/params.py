@@ -34,11 +34,11 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("MQ_ALT_KP", 3.98, 0.01, 100.0, "N/m", "altitude PD proportional gain Kp (paper: 3.98)"),
     ParamDef("MQ_ALT_KD", 1.96, 0.0, 100.0, "N/(m/s)", "altitude PD derivative gain Kd (paper: 1.96)"),
     # -- velocity error -> desired roll/pitch (Eqs. 25-28) --
-    ParamDef("MQ_VEL_K1", 1.8, 0.01, 20.0, "1/s", "north velocity-error gain K1 (desired accel per m/s)"),
-    ParamDef("MQ_VEL_K2", 1.8, 0.01, 20.0, "1/s", "east velocity-error gain K2 (desired accel per m/s)"),
+    ParamDef("MQ_VEL_K1", 1.4, 0.01, 20.0, "1/s", "north velocity-error gain K1 (desired accel per m/s)"),
+    ParamDef("MQ_VEL_K2", 1.4, 0.01, 20.0, "1/s", "east velocity-error gain K2 (desired accel per m/s)"),
     # -- attitude pole placement on the decoupled double integrators (Eq. 34) --
-    ParamDef("MQ_RP_POLE1", -5.0, -100.0, -0.01, "1/s", "roll/pitch closed-loop pole 1 (real, negative)"),
-    ParamDef("MQ_RP_POLE2", -5.0, -100.0, -0.01, "1/s", "roll/pitch closed-loop pole 2 (real, negative)"),
+    ParamDef("MQ_RP_POLE1", -8.0, -100.0, -0.01, "1/s", "roll/pitch closed-loop pole 1 (real, negative)"),
+    ParamDef("MQ_RP_POLE2", -8.0, -100.0, -0.01, "1/s", "roll/pitch closed-loop pole 2 (real, negative)"),
     ParamDef("MQ_YAW_POLE1", -2.5, -100.0, -0.01, "1/s", "yaw closed-loop pole 1 (real, negative)"),
     ParamDef("MQ_YAW_POLE2", -2.5, -100.0, -0.01, "1/s", "yaw closed-loop pole 2 (real, negative)"),
     # -- position hold outer loop --

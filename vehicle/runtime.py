@@ -1,0 +1,144 @@
+"""Pacing simulated time against the wall clock, and driving the I/O ports.
+
+Simulated time is the master clock (vehicle.sim counts physics steps). This
+layer only decides *when* to take those steps: at real time, k times faster,
+or as fast as possible. It paces to absolute deadlines -- step n is due at
+wall time start + n dt / speed -- so a late wake-up is caught up with more
+fixed steps, never with a longer step and never with ``sleep(dt)``. Between
+steps it hands the remaining time to the ports' ``poll`` (which waits on their
+sockets), so input is handled as it arrives.
+
+The vehicle knows nothing of networks: a :class:`Port` (MAVLink bridge, zenoh
+mirror) is anything with the four methods below.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+from vehicle.sim import Vehicle
+
+# After a stall longer than this (suspend, debugger), re-anchor instead of
+# racing through the backlog; the skipped wall time is counted and reported.
+MAX_CATCH_UP_S = 1.0
+# In free-running mode, let the ports look at their sockets this often (sim time).
+FREE_RUN_POLL_S = 0.004
+
+
+class Port(Protocol):
+    def deadline(self) -> float | None:
+        """Next simulated time (s) at which on_timer must run; None: no timer."""
+
+    def on_timer(self, vehicle: Vehicle) -> None:
+        """Called once vehicle.time_s >= deadline(): send what is due."""
+
+    def poll(self, vehicle: Vehicle, timeout_s: float) -> None:
+        """Wait at most timeout_s of wall time for input; handle what arrived."""
+
+    def close(self) -> None:
+        """Release sockets and sessions."""
+
+
+class Clock(Protocol):
+    def __call__(self) -> float: ...
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeStats:
+    sim_time_s: float
+    wall_time_s: float
+    cpu_time_s: float
+    steps: int
+    stalls: int              # times the loop fell more than MAX_CATCH_UP_S behind and re-anchored
+    max_lag_s: float         # worst lateness of a physics step behind its deadline (wall)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else float("inf")
+
+    @property
+    def cpu_fraction(self) -> float:
+        return self.cpu_time_s / self.wall_time_s if self.wall_time_s > 0 else 0.0
+
+
+class Runtime:
+    """Runs a vehicle and its ports until stopped or until duration_s of sim time."""
+
+    def __init__(self, vehicle: Vehicle, ports: list[Port], *, speed: float | None = 1.0,
+                 duration_s: float | None = None, clock: Clock = time.monotonic) -> None:
+        if speed is not None and not speed > 0.0:
+            raise ValueError(f"speed must be positive or None (as fast as possible), got {speed}")
+        self.vehicle = vehicle
+        self.ports = list(ports)
+        self.speed = speed
+        self.duration_s = duration_s
+        self.clock = clock
+        self._stop = False
+
+    def request_stop(self) -> None:
+        """Safe from a signal handler: the loop ends after its current batch."""
+        self._stop = True
+
+    def _next_deadline(self) -> float:
+        d = [p.deadline() for p in self.ports]
+        return min((x for x in d if x is not None), default=float("inf"))
+
+    def _run_timers(self) -> None:
+        v = self.vehicle
+        t = v.time_s + 1e-12
+        for p in self.ports:
+            dl = p.deadline()
+            if dl is not None and dl <= t:
+                p.on_timer(v)
+
+    def run(self) -> RuntimeStats:
+        v = self.vehicle
+        dt = v.dt_s
+        end_step = None if self.duration_s is None else v.steps + round(self.duration_s / dt)
+        wall0 = self.clock()
+        cpu0 = time.process_time()
+        step0 = v.steps
+        anchor_wall, anchor_step = wall0, v.steps
+        stalls = 0
+        max_lag = 0.0
+        self._run_timers()
+        while not self._stop and (end_step is None or v.steps < end_step):
+            if self.speed is None:
+                target = v.steps + max(1, round(FREE_RUN_POLL_S / dt))
+            else:
+                now = self.clock()
+                due = anchor_step + int((now - anchor_wall) * self.speed / dt)
+                behind_s = (due - v.steps) * dt / self.speed
+                if behind_s > MAX_CATCH_UP_S:
+                    stalls += 1
+                    anchor_wall, anchor_step = now, v.steps
+                    due = v.steps
+                elif due > v.steps:
+                    max_lag = max(max_lag, behind_s - dt / self.speed)
+                target = due
+            if end_step is not None:
+                target = min(target, end_step)
+            while v.steps < target:
+                v.step()
+                if v.time_s + 1e-12 >= self._next_deadline():
+                    self._run_timers()
+            if self._stop or (end_step is not None and v.steps >= end_step):
+                break
+            if self.speed is None:
+                timeout = 0.0
+            else:
+                # wake for the next control step: the physics steps in between
+                # cannot use new input, and fewer wake-ups cost less CPU
+                k = v.steps_per_control
+                wake_step = (v.steps // k + 1) * k
+                next_wall = anchor_wall + (wake_step - anchor_step) * dt / self.speed
+                timeout = max(0.0, next_wall - self.clock())
+            for i, p in enumerate(self.ports):
+                # only the last port may block; the others are drained without waiting
+                p.poll(v, timeout if i == len(self.ports) - 1 else 0.0)
+            if not self.ports and timeout > 0.0:
+                time.sleep(timeout)
+        wall = self.clock() - wall0
+        return RuntimeStats(v.time_s - step0 * dt, wall, time.process_time() - cpu0, v.steps - step0, stalls, max_lag)
