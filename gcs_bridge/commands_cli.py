@@ -19,8 +19,15 @@ def register(fn: Register) -> Register:
 # Modules that define sub-commands; importing them fills REGISTRY.
 from gcs_bridge import cli_offline  # noqa: E402,F401  (paper, bench)
 
-try:  # the vehicle and the router arrive with their own modules
-    from gcs_bridge import cli_run  # noqa: E402,F401
-except ImportError as exc:  # pragma: no cover - only while the module is absent
+try:  # `mavquad run` (the vehicle with MAVLink)
+    import gcs_bridge.cli_run  # noqa: E402,F401
+except ModuleNotFoundError as exc:  # pragma: no cover - only while the module is absent
     if exc.name != "gcs_bridge.cli_run":
+        raise
+
+try:  # `mavquad router` (zenoh). `import a.b` (not `from a import b`) so that a
+    # missing module reports name "gcs_bridge.cli_router", not "gcs_bridge"
+    import gcs_bridge.cli_router  # noqa: E402,F401
+except ModuleNotFoundError as exc:  # pragma: no cover - only while the module is absent
+    if exc.name != "gcs_bridge.cli_router":
         raise

@@ -282,7 +282,7 @@ def normalize_quaternion(s, ns=SCALAR) -> list:
     """Project the attitude back onto the unit sphere after a step."""
     qw, qx, qy, qz = s[6], s[7], s[8], s[9]
     inv = 1.0 / ns.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    s = list(s)
+    s = s if isinstance(s, list) else list(s)      # rk4_step returns a fresh list: edit it in place
     s[6], s[7], s[8], s[9] = qw * inv, qx * inv, qy * inv, qz * inv
     return s
 

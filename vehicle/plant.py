@@ -46,6 +46,8 @@ class FullPlant:
         self.voltages: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self._motor = af.motor_coefficients
         self.motor_health = [1.0, 1.0, 1.0, 1.0]    # 0 = failed motor (no voltage reaches it)
+        self._inputs_key: tuple | None = None
+        self._inputs = PlantInputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     @classmethod
     def from_euler(cls, af: Airframe, *, position_ned=(0.0, 0.0, 0.0), velocity_ned=(0.0, 0.0, 0.0),
@@ -77,9 +79,12 @@ class FullPlant:
         )
 
     def step(self, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-        v = self.voltages
-        u = PlantInputs(v[0], v[1], v[2], v[3], wind_ned[0], wind_ned[1], wind_ned[2])
-        s = rk4_step(plant_derivative, self.state, u, self.params, self.dt_s)
+        key = (self.voltages, wind_ned)
+        if key != self._inputs_key:           # inputs change at the control rate, not every step
+            v = self.voltages
+            self._inputs = PlantInputs(v[0], v[1], v[2], v[3], wind_ned[0], wind_ned[1], wind_ned[2])
+            self._inputs_key = key
+        s = rk4_step(plant_derivative, self.state, self._inputs, self.params, self.dt_s)
         s = normalize_quaternion(s)
         if self.ground:
             s = ground_contact(s)
