@@ -1,0 +1,213 @@
+"""`mavquad run`: the vehicle on its real-time loop, with its MAVLink links (and zenoh).
+
+Prints the connection strings at start, ends with a line that starts with
+``mavquad ready:`` (what test harnesses wait for), stops cleanly on SIGINT or
+SIGTERM (exit status 0) and prints a one-line summary at exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import signal
+import sys
+
+from gcs_bridge.commands_cli import register
+
+READY_PREFIX = "mavquad ready:"
+
+
+def _speed(text: str) -> float | None:
+    if text.strip().lower() in ("max", "inf", "fast"):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"speed must be a number or 'max', got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"speed must be positive, got {text!r}")
+    return value
+
+
+def _home(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"home must be LAT,LON,ALT (degrees, degrees, metres AMSL), got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
+        raise argparse.ArgumentTypeError(f"home {text!r} is not a latitude, longitude and altitude")
+    return lat, lon, alt
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: value must be a number, got {value!r}") from None
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+    return value
+
+
+def _udp_out(text: str):
+    from gcs_bridge.link import parse_udp_url
+
+    try:
+        return parse_udp_url(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+try:  # the zenoh mirror's flags and Port; `run` works without them
+    from gcs_bridge.zenoh_mirror import add_zenoh_arguments, make_zenoh_port
+except ModuleNotFoundError as exc:  # pragma: no cover - only while the module is absent
+    if exc.name not in ("gcs_bridge.zenoh_mirror", "zenoh"):
+        raise
+    add_zenoh_arguments = None
+    make_zenoh_port = None
+
+
+@register
+def _register(sub: argparse._SubParsersAction) -> None:
+    from gcs_bridge.telemetry import DEFAULT_HOME
+
+    p = sub.add_parser("run", help="fly the virtual quadrotor: MAVLink on UDP (PX4 SITL ports), zenoh mirror")
+    p.add_argument("--instance", type=int, default=0, metavar="N",
+                   help="vehicle N of a swarm: ports 18570+N / 14580+N, API destination 14540+N, sysid 1+N (default 0)")
+    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default 1 + instance)")
+    p.add_argument("--speed", type=_speed, default=1.0, metavar="K|max",
+                   help="simulated seconds per wall second, or 'max' for as fast as possible (default 1)")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
+    p.add_argument("--home", type=_home, default=DEFAULT_HOME, metavar="LAT,LON,ALT",
+                   help="home position, degrees and metres AMSL (default PX4 SITL's %s)" % ",".join(map(str, DEFAULT_HOME)))
+    p.add_argument("--out", type=_udp_out, action="append", default=[], metavar="udp:HOST:PORT",
+                   help="another MAVLink destination (repeatable); GCS stream rates")
+    p.add_argument("--log", default=None, metavar="FILE.tlog", help="record every MAVLink frame sent and received")
+    p.add_argument("--bind", default="127.0.0.1", metavar="ADDR", help="address to bind the links to (default 127.0.0.1)")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="set a parameter at start (repeatable)")
+    p.add_argument("--airframe", default=None, metavar="FILE", help="airframe TOML file (default: the paper's Table 1)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (wind gusts)")
+    if add_zenoh_arguments is not None:
+        add_zenoh_arguments(p)
+    p.set_defaults(func=run_command)
+
+
+def _banner(args, sysid: int, plans, speed: float | None) -> list[str]:
+    from gcs_bridge.link import API_BIND_PORT, API_DESTINATION_PORT, GCS_BIND_PORT, GCS_DESTINATION_PORT
+
+    n = args.instance
+    lat, lon, alt = args.home
+    lines = [
+        f"mavquad run: sysid {sysid}, instance {n}, speed {'max' if speed is None else f'{speed:g}x'}, "
+        f"home {lat:.7f},{lon:.7f},{alt:.1f}",
+    ]
+    for plan in plans:
+        dest = "-" if plan.destination is None else f"{plan.destination[0]}:{plan.destination[1]}"
+        lines.append(f"  {plan.name:<4} link {plan.bind[0]}:{plan.bind[1]} -> {dest}")
+    api_dest = API_DESTINATION_PORT + n
+    lines += [
+        "connect with:",
+        f"  QGroundControl: nothing to type, it listens on UDP {GCS_DESTINATION_PORT}",
+        f"  MAVProxy:       mavproxy.py --master=udpin:127.0.0.1:{GCS_DESTINATION_PORT}",
+        f"  MAVSDK:         await System().connect(system_address=\"udpin://127.0.0.1:{api_dest}\")",
+        f"  pymavlink:      mavutil.mavlink_connection(\"udpin:127.0.0.1:{api_dest}\")",
+        f"  or send to the vehicle's own port: mavutil.mavlink_connection(\"udpout:127.0.0.1:{API_BIND_PORT + n}\")",
+    ]
+    lines.append(
+        f"{READY_PREFIX} sysid={sysid} gcs={GCS_BIND_PORT + n} api={API_BIND_PORT + n} api_dest={api_dest}"
+    )
+    return lines
+
+
+def run_command(args: argparse.Namespace) -> int:
+    from gcs_bridge.link import MavlinkBridge, default_link_plans
+    from gcs_bridge.telemetry import TelemetryContext
+    from gcs_bridge.tlog import TlogWriter
+    from vehicle.airframe import DEFAULT_AIRFRAME, AirframeError, load_airframe
+    from vehicle.params import ParameterError, ParameterStore
+    from vehicle.runtime import Runtime
+    from vehicle.sim import Vehicle
+
+    def fail(text: str) -> int:
+        print(f"mavquad run: {text}", file=sys.stderr)
+        return 2
+
+    if not 0 <= args.instance < 100:
+        return fail(f"--instance must be 0..99, got {args.instance}")
+    sysid = 1 + args.instance if args.sysid is None else args.sysid
+    if not 1 <= sysid <= 255:
+        return fail(f"--sysid must be 1..255, got {sysid}")
+    try:
+        airframe = DEFAULT_AIRFRAME if args.airframe is None else load_airframe(args.airframe)
+    except AirframeError as exc:
+        return fail(str(exc))
+    try:
+        params = ParameterStore(dict(args.param))
+    except ParameterError as exc:
+        return fail(f"--param {exc}")
+
+    vehicle = Vehicle(airframe, params, seed=args.seed)
+    lat, lon, alt = args.home
+    ctx = TelemetryContext(sysid=sysid, home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt)
+    plans = default_link_plans(args.instance, bind_host=args.bind, outs=tuple(args.out))
+    tlog = None
+    if args.log:
+        try:
+            tlog = TlogWriter(args.log)
+        except OSError as exc:
+            return fail(f"--log {args.log}: {exc.strerror}")
+    try:
+        bridge = MavlinkBridge.open(vehicle, ctx, plans, tlog=tlog)
+    except OSError as exc:
+        if tlog is not None:
+            tlog.close()
+        return fail(f"cannot bind the MAVLink ports ({exc.strerror}); is instance {args.instance} already running?")
+    ports = []
+    # ---- zenoh mirror hook ----------------------------------------------------
+    # The zenoh helper's Port (gcs_bridge/zenoh_mirror.py) joins here; it goes
+    # first because the runtime lets only the last port block, and the MAVLink
+    # bridge is the one that waits on sockets.
+    if make_zenoh_port is not None:
+        zenoh_port = make_zenoh_port(args, vehicle, sysid, ctx)
+        if zenoh_port is not None:
+            ports.append(zenoh_port)
+    # ----------------------------------------------------------------------------
+    ports.append(bridge)
+
+    # show the real bound ports (--out links bind an ephemeral one)
+    plans = [dataclasses.replace(p, bind=bridge.links[p.name].bound) for p in plans]
+    runtime = Runtime(vehicle, ports, speed=args.speed, duration_s=args.duration)
+
+    def stop(signum, frame):
+        runtime.request_stop()
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    print("\n".join(_banner(args, sysid, plans, args.speed)), flush=True)
+    try:
+        stats = runtime.run()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for port in ports:
+            try:
+                port.close()
+            except Exception as exc:  # closing must not hide the summary
+                print(f"mavquad run: closing {type(port).__name__}: {exc}", file=sys.stderr)
+    snap = vehicle.snapshot()
+    print(
+        f"mavquad run: sim {stats.sim_time_s:.2f} s in {stats.wall_time_s:.2f} s wall "
+        f"(real-time factor {stats.realtime_factor:.2f}, cpu {stats.cpu_fraction:.0%}, stalls {stats.stalls}); "
+        f"{bridge.summary()}; commands_rejected={snap.counters.commands_rejected}",
+        flush=True,
+    )
+    return 0

@@ -1,0 +1,174 @@
+"""The vehicle's MAVLink endpoint, sans-I/O: every service behind one handle().
+
+``MavlinkNode`` owns no socket and reads no clock. The link layer gives it
+each decoded message with the simulated time and the peer it came from, and
+delivers whatever comes back according to ``Outgoing.to``:
+
+* a :class:`Peer` -- that peer only (a command's ACK goes to its sender);
+* :class:`OnLink` -- every destination of one link (that link's streams);
+* ``EVERYONE`` -- every destination of every link (STATUSTEXT, changed parameters).
+
+Each link has its own :class:`StreamScheduler` (PX4's per-instance rates:
+"normal" for a ground station link, "onboard" for the API link), so
+SET_MESSAGE_INTERVAL on one link leaves the others alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from gcs_bridge.commands import CommandService
+from gcs_bridge.ftp import FtpService
+from gcs_bridge.mission import MissionService
+from gcs_bridge.offboard import OffboardService
+from gcs_bridge.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
+from gcs_bridge.params import ParamService
+from gcs_bridge.telemetry import CommStats, StreamScheduler, TelemetryContext, encode
+from vehicle.interface import Event, Snapshot
+
+
+@dataclass(frozen=True, slots=True)
+class Peer:
+    """A remote endpoint of one link: where a reply goes."""
+
+    link: str
+    address: tuple[str, int]
+
+
+@dataclass(frozen=True, slots=True)
+class OnLink:
+    """Every destination of one link (its fixed destination and its peers)."""
+
+    link: str
+
+
+@dataclass(slots=True)
+class NodeCounters:
+    received: int = 0          # decoded frames
+    bad_frames: int = 0        # bad CRC, bad prefix, truncated, undecodable
+    unknown_messages: int = 0  # valid frames of messages this dialect does not know
+    unhandled: int = 0         # known messages no service uses (their HEARTBEATs, ...)
+    sent: int = 0              # messages handed out (before fan-out to peers)
+
+    @property
+    def errors(self) -> int:
+        return self.bad_frames + self.unknown_messages
+
+
+class LinkState:
+    """Per-link state the services see through commands.LinkStreams."""
+
+    def __init__(self, node: MavlinkNode, name: str, rates_hz: Mapping[str, float]) -> None:
+        self._node = node
+        self.name = name
+        self.streams = StreamScheduler(rates_hz)
+
+    def encode_now(self, name: str) -> mavlink2.MAVLink_message:
+        return encode(name, self._node.vehicle.snapshot(), self._node.context())
+
+
+# Messages each service consumes; the rest are counted as unhandled.
+_COMMAND_TYPES = {"COMMAND_LONG", "COMMAND_INT", "SET_MODE"}
+_PARAM_TYPES = {"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"}
+_OFFBOARD_TYPES = {"SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"}
+_MISSION_TYPES = {"MISSION_REQUEST_LIST", "MISSION_CLEAR_ALL", "MISSION_COUNT", "MISSION_REQUEST", "MISSION_REQUEST_INT"}
+
+
+class MavlinkNode:
+    def __init__(
+        self,
+        vehicle: VehicleAPI,
+        ctx: TelemetryContext,
+        links: Mapping[str, Mapping[str, float]],
+        *,
+        param_burst: int = 5,
+        param_period_s: float = 0.002,
+    ) -> None:
+        self.vehicle = vehicle
+        self.ctx = ctx
+        self.texts = StatusTextEncoder()
+        self.links: dict[str, LinkState] = {name: LinkState(self, name, rates) for name, rates in links.items()}
+        self.commands = CommandService(vehicle, ctx, self.texts)
+        self.params = ParamService(vehicle, ctx, self.texts, burst=param_burst, period_s=param_period_s)
+        self.offboard = OffboardService(vehicle, ctx, self.texts)
+        self.mission = MissionService(ctx)
+        self.ftp = FtpService(ctx)
+        self.counters = NodeCounters()
+
+    # ---- link health, as SYS_STATUS reports it ------------------------------
+
+    def note_bad_frames(self, n: int = 1) -> None:
+        """The link layer found bytes it could not use (e.g. a truncated frame)."""
+        self.counters.bad_frames += n
+
+    def comm_stats(self) -> CommStats:
+        return CommStats.from_counts(self.counters.errors, self.counters.received)
+
+    def context(self) -> TelemetryContext:
+        return replace(self.ctx, comm=self.comm_stats())
+
+    # ---- input ----------------------------------------------------------------
+
+    def handle(self, msg: mavlink2.MAVLink_message, now_s: float, peer: Peer) -> list[Outgoing]:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.counters.bad_frames += 1
+            return []
+        if kind.startswith("UNKNOWN_"):
+            self.counters.unknown_messages += 1
+            return []
+        self.counters.received += 1
+        if kind in _COMMAND_TYPES:
+            out = self.commands.handle(msg, now_s, peer, self.links[peer.link])
+        elif kind in _OFFBOARD_TYPES:
+            out = self.offboard.handle(msg, now_s, peer)
+        elif kind in _PARAM_TYPES:
+            out = self.params.handle(msg, now_s, peer)
+        elif kind in _MISSION_TYPES:
+            out = self.mission.handle(msg, now_s, peer)
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            out = self.ftp.handle(msg, now_s, peer)
+        elif kind == "TIMESYNC":
+            out = self._timesync(msg, now_s, peer)
+        else:
+            self.counters.unhandled += 1
+            out = []
+        self.counters.sent += len(out)
+        return out
+
+    def _timesync(self, msg, now_s: float, peer: Peer) -> list[Outgoing]:
+        """Answer a TIMESYNC request (tc1 == 0) with our (simulated) clock in ns."""
+        if msg.tc1 != 0:
+            return []
+        return [Outgoing(mavlink2.MAVLink_timesync_message(int(round(now_s * 1e9)), msg.ts1), peer)]
+
+    # ---- timers ---------------------------------------------------------------
+
+    def deadline(self) -> float | None:
+        times = [link.streams.deadline() for link in self.links.values()]
+        times += [self.params.deadline(), self.offboard.deadline()]
+        return min((t for t in times if t is not None), default=None)
+
+    def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
+        """Everything due at now_s; all streams from the one snapshot."""
+        out: list[Outgoing] = []
+        ctx: TelemetryContext | None = None
+        for link in self.links.values():
+            due = link.streams.due(now_s)
+            if due:
+                if ctx is None:
+                    ctx = self.context()
+                out.extend(Outgoing(encode(name, snapshot, ctx), OnLink(link.name)) for name in due)
+        out.extend(self.params.on_timer(now_s))
+        out.extend(self.offboard.on_timer(now_s))
+        self.counters.sent += len(out)
+        return out
+
+    def events(self, events: list[Event]) -> list[Outgoing]:
+        """Vehicle events -> STATUSTEXT for every client."""
+        out = [Outgoing(m, EVERYONE) for e in events for m in self.texts.encode(e.severity, e.text)]
+        self.counters.sent += len(out)
+        return out
