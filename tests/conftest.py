@@ -1,19 +1,147 @@
-"""Shared test helpers for the MAVLink bridge (and the other client tests).
+"""Shared test helpers: a simulated vehicle in a subprocess, and fake snapshots.
 
 Fixtures
 --------
+``mavquad_vehicle``
+    A factory that starts ``python -m gcs_bridge.cli run --instance N ...`` in a
+    new process group, waits for its ``mavquad ready:`` line and returns a
+    :class:`RunningVehicle` with the ports to talk to::
+
+        def test_something(mavquad_vehicle):
+            v = mavquad_vehicle(instance=12, speed=10, extra=["--param", "COM_OF_LOSS_T=0.5"])
+            conn = mavutil.mavlink_connection(v.api_udpout)   # "udpout:127.0.0.1:<14580+N>"
+            ...
+
+    Every vehicle started through the factory is stopped (SIGTERM, then SIGKILL
+    to the group) when the test ends. ``--no-zenoh`` is passed unless
+    ``zenoh=True``. Use a distinct instance per test module (10 and up; the
+    MAVLink tests use 10-29, leave 30-59 to the MAVSDK/MAVProxy/zenoh tests and
+    pick from 60-99 for new ones) so tests never share ports. The GCS link of
+    every instance sends to 127.0.0.1:14550 (as PX4 SITL does); tests should
+    talk to ``api_port`` / ``gcs_port`` (the vehicle's own bound ports, which
+    answer any sender) or listen on ``api_destination`` (14540+N).
+
+    RunningVehicle fields: instance, sysid, speed, gcs_port (18570+N),
+    api_port (14580+N), api_destination (14540+N), process (Popen), banner
+    (lines printed before ready), plus ``api_udpout`` / ``gcs_udpout``
+    pymavlink connection strings, ``stop() -> (returncode, remaining stdout)``.
+
 ``make_snapshot``
-    A factory: ``make_snapshot(**overrides) -> Snapshot`` with plausible values
-    (on the ground, disarmed, HOLD) so sans-I/O tests need no simulator.
+    ``make_snapshot(**overrides) -> Snapshot`` with plausible values (on the
+    ground, disarmed, HOLD) for sans-I/O tests that need no simulator.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import pytest
 
 from vehicle.interface import Battery, FlightMode, LandedState, Snapshot
+
+REPO = Path(__file__).resolve().parents[1]
+READY_PREFIX = "mavquad ready:"
+START_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 10.0
+
+
+@dataclass
+class RunningVehicle:
+    instance: int
+    sysid: int
+    speed: float | None
+    process: subprocess.Popen
+    banner: list[str] = field(default_factory=list)
+
+    @property
+    def gcs_port(self) -> int:
+        return 18570 + self.instance
+
+    @property
+    def api_port(self) -> int:
+        return 14580 + self.instance
+
+    @property
+    def api_destination(self) -> int:
+        return 14540 + self.instance
+
+    @property
+    def api_udpout(self) -> str:
+        return f"udpout:127.0.0.1:{self.api_port}"
+
+    @property
+    def gcs_udpout(self) -> str:
+        return f"udpout:127.0.0.1:{self.gcs_port}"
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> tuple[int, str]:
+        """SIGTERM the vehicle (a clean stop), SIGKILL its group if it hangs; return (code, rest of stdout)."""
+        proc = self.process
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        try:
+            out, _ = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            out, _ = proc.communicate(timeout=timeout_s)
+        return proc.returncode, out or ""
+
+
+def start_vehicle(instance: int, *, speed: float | str | None = 10, sysid: int | None = None,
+                  extra: list[str] | None = None, zenoh: bool = False) -> RunningVehicle:
+    """Start `mavquad run` and wait (bounded) for its ready line."""
+    cmd = [sys.executable, "-u", "-m", "gcs_bridge.cli", "run", "--instance", str(instance),
+           "--speed", "max" if speed is None else str(speed)]
+    if sysid is not None:
+        cmd += ["--sysid", str(sysid)]
+    if not zenoh:
+        cmd.append("--no-zenoh")
+    cmd += list(extra or [])
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True, bufsize=1)
+    vehicle = RunningVehicle(instance, sysid if sysid is not None else 1 + instance,
+                             None if speed is None else float(speed), proc)
+    deadline = time.monotonic() + START_TIMEOUT_S
+    assert proc.stdout is not None
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stdout], [], [], max(0.0, deadline - time.monotonic()))
+        if not ready:
+            break
+        line = proc.stdout.readline()
+        if not line:   # exited
+            break
+        vehicle.banner.append(line.rstrip("\n"))
+        if line.startswith(READY_PREFIX):
+            return vehicle
+    code, rest = vehicle.stop()
+    raise RuntimeError(f"mavquad run did not become ready (exit {code}):\n" + "\n".join(vehicle.banner) + rest)
+
+
+@pytest.fixture
+def mavquad_vehicle():
+    """Factory fixture: ``mavquad_vehicle(instance, speed=10, sysid=None, extra=None, zenoh=False)``."""
+    started: list[RunningVehicle] = []
+
+    def factory(instance: int, **kwargs) -> RunningVehicle:
+        v = start_vehicle(instance, **kwargs)
+        started.append(v)
+        return v
+
+    yield factory
+    for v in started:
+        v.stop()
 
 
 def _snapshot(**overrides) -> Snapshot:
