@@ -1,0 +1,162 @@
+"""What the zenoh mirror publishes: JSON built from the very MAVLink messages the
+links send, and the full-snapshot status document (pure functions, no session).
+
+Telemetry payloads are ``msg.to_dict()`` of the message that
+``gcs_bridge.telemetry`` encodes for the same instant, minus ``mavpackettype``,
+plus ``time_boot_ms`` where the message has no such field. MAVLink carries
+``float`` fields as float32, so the mirror rounds those fields to float32 too:
+a zenoh subscriber then reads exactly the numbers a pymavlink receiver decodes,
+not numbers that differ in the eighth digit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from array import array
+from collections.abc import Callable
+from typing import Any
+
+from vehicle.interface import Setpoint, Snapshot
+
+Payload = dict[str, Any]
+
+
+class Float32Fields:
+    """Per MAVLink message class, which fields are float32 (scalars and arrays)."""
+
+    def __init__(self) -> None:
+        self._by_type: dict[type, tuple[tuple[str, ...], tuple[str, ...]]] = {}
+
+    def split(self, msg: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        cls = type(msg)
+        cached = self._by_type.get(cls)
+        if cached is None:
+            scalars, arrays = [], []
+            for name, ftype, length in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths):
+                if ftype == "float":
+                    (arrays if length else scalars).append(name)
+            cached = self._by_type[cls] = (tuple(scalars), tuple(arrays))
+        return cached
+
+
+_FLOAT32 = Float32Fields()
+
+
+def message_payload(msg: Any, time_boot_ms: int) -> Payload:
+    """MAVLink message -> the dict a pymavlink receiver would decode, plus time_boot_ms."""
+    d = msg.to_dict()
+    del d["mavpackettype"]
+    scalars, arrays = _FLOAT32.split(msg)
+    if scalars:
+        rounded = array("f", [d[k] for k in scalars]).tolist()
+        for k, v in zip(scalars, rounded):
+            d[k] = v
+    for k in arrays:
+        d[k] = array("f", d[k]).tolist()
+    for k, v in d.items():
+        if type(v) is tuple:       # integer arrays: JSON has no tuples, pymavlink decodes lists
+            d[k] = list(v)
+    d.setdefault("time_boot_ms", time_boot_ms)
+    return d
+
+
+def heartbeat_payload(msg: Any, snap: Snapshot) -> Payload:
+    """HEARTBEAT's fields plus what a human reads off it: armed, mode name, landed state."""
+    d = message_payload(msg, snap.time_boot_ms)
+    d["armed"] = snap.armed
+    d["mode"] = snap.mode.name
+    d["landed_state"] = snap.landed_state.name
+    return d
+
+
+def motors_payload(msg: Any, snap: Snapshot) -> Payload:
+    """ACTUATOR_OUTPUT_STATUS with ``actuator`` cut to the active outputs (motors 1
+    front, 2 right, 3 rear, 4 left, each 0..1 of the maximum rotor speed)."""
+    d = message_payload(msg, snap.time_boot_ms)
+    active = int(d["active"])
+    d["actuator"] = d["actuator"][: active.bit_length()]
+    return d
+
+
+def status_payload(snap: Snapshot, sysid: int, bridge_counters: dict[str, int]) -> Payload:
+    """The full snapshot, for late joiners and ``get``: SI units, names say frame and unit."""
+    b = snap.battery
+    c = snap.counters
+    return {
+        "sysid": sysid,
+        "time_boot_ms": snap.time_boot_ms,
+        "time_s": snap.time_s,
+        "mode": snap.mode.name,
+        "armed": snap.armed,
+        "landed_state": snap.landed_state.name,
+        "position_ned_m": list(snap.position_ned_m),
+        "velocity_ned_mps": list(snap.velocity_ned_mps),
+        "acceleration_ned_mps2": list(snap.acceleration_ned_mps2),
+        "altitude_m": snap.altitude_m,
+        "attitude": {
+            "roll_rad": snap.roll_rad,
+            "pitch_rad": snap.pitch_rad,
+            "yaw_rad": snap.yaw_rad,
+            "q_wxyz": list(snap.q_wxyz),
+            "omega_frd_radps": list(snap.omega_frd_radps),
+        },
+        "motors": {
+            "output": list(snap.motor_output),
+            "rotor_speed_radps": list(snap.rotor_speed_radps),
+            "voltage_v": list(snap.motor_voltage_v),
+            "thrust_n": snap.thrust_n,
+            "torque_nm": list(snap.torque_nm),
+        },
+        "battery": {
+            "voltage_v": b.voltage_v,
+            "current_a": b.current_a,
+            "consumed_mah": b.consumed_mah,
+            "remaining": b.remaining,
+        },
+        "setpoint": setpoint_payload(snap.setpoint),
+        "counters": {
+            "commands_rejected": c.commands_rejected,
+            "setpoints_rejected": c.setpoints_rejected,
+            "physics_steps": c.physics_steps,
+            "control_steps": c.control_steps,
+            "zenoh": dict(bridge_counters),
+        },
+    }
+
+
+def setpoint_payload(sp: Setpoint | None) -> Payload | None:
+    if sp is None:
+        return None
+    return {
+        "frame": sp.frame.value,
+        "position_m": list(sp.position_m),
+        "velocity_mps": list(sp.velocity_mps),
+        "yaw_rad": sp.yaw_rad,
+        "yaw_rate_radps": sp.yaw_rate_radps,
+    }
+
+
+def dumps(payload: Payload) -> bytes:
+    """Compact JSON; a NaN or Inf (which JSON cannot carry) becomes null."""
+    try:
+        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_finite_or_none(payload), separators=(",", ":"), allow_nan=False).encode()
+
+
+def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
+PayloadBuilder = Callable[[Any, Snapshot], Payload]
+
+
+def plain_payload(msg: Any, snap: Snapshot) -> Payload:
+    return message_payload(msg, snap.time_boot_ms)
