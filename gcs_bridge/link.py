@@ -285,15 +285,23 @@ class MavlinkBridge:
         return self.node.deadline()
 
     def on_timer(self, vehicle) -> None:
+        # Input first, without waiting: when the runtime catches up after a
+        # stall it steps many times between polls, and setpoints must not sit
+        # in the socket for all of that (the offboard watchdog counts sim time).
+        self._receive(vehicle, 0.0)
         now = vehicle.time_s
         self._deliver(self.node.events(vehicle.drain_events()))
         self._deliver(self.node.on_timer(now, vehicle.snapshot()))
 
     def poll(self, vehicle, timeout_s: float) -> None:
+        if self._receive(vehicle, timeout_s):
+            self._deliver(self.node.events(vehicle.drain_events()))
+
+    def _receive(self, vehicle, timeout_s: float) -> bool:
         try:
             ready = self._selector.select(max(0.0, timeout_s))
         except InterruptedError:
-            return
+            return False
         for key, _ in ready:
             link: UdpLink = key.data
             messages, bad = link.receive()
@@ -301,8 +309,7 @@ class MavlinkBridge:
                 self.node.note_bad_frames(bad)
             for addr, msg in messages:
                 self._deliver(self.node.handle(msg, vehicle.time_s, Peer(link.name, addr)))
-        if ready:
-            self._deliver(self.node.events(vehicle.drain_events()))
+        return bool(ready)
 
     def close(self) -> None:
         self._selector.close()

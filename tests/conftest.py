@@ -15,8 +15,8 @@ Fixtures
     Every vehicle started through the factory is stopped (SIGTERM, then SIGKILL
     to the group) when the test ends. ``--no-zenoh`` is passed unless
     ``zenoh=True``. Use a distinct instance per test module (10 and up; the
-    MAVLink tests use 10-29, leave 30-59 to the MAVSDK/MAVProxy/zenoh tests and
-    pick from 60-99 for new ones) so tests never share ports. The GCS link of
+    MAVLink tests use 10-19; the MAVSDK, MAVProxy and zenoh tests pick their own
+    ranges above 20) so tests never share ports. The GCS link of
     every instance sends to 127.0.0.1:14550 (as PX4 SITL does); tests should
     talk to ``api_port`` / ``gcs_port`` (the vehicle's own bound ports, which
     answer any sender) or listen on ``api_destination`` (14540+N).
@@ -96,7 +96,7 @@ class RunningVehicle:
             except ProcessLookupError:
                 pass
             out, _ = proc.communicate(timeout=timeout_s)
-        return proc.returncode, out or ""
+        return proc.returncode, (out or b"").decode("utf-8", errors="replace")
 
 
 def start_vehicle(instance: int, *, speed: float | str | None = 10, sysid: int | None = None,
@@ -109,24 +109,32 @@ def start_vehicle(instance: int, *, speed: float | str | None = 10, sysid: int |
     if not zenoh:
         cmd.append("--no-zenoh")
     cmd += list(extra or [])
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True, bufsize=1)
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True, bufsize=0)
     vehicle = RunningVehicle(instance, sysid if sysid is not None else 1 + instance,
                              None if speed is None else float(speed), proc)
-    deadline = time.monotonic() + START_TIMEOUT_S
+    # Read the raw pipe (select + os.read): a buffered readline could hold the
+    # ready line in Python's buffer while select waits on an empty pipe.
     assert proc.stdout is not None
+    fd = proc.stdout.fileno()
+    pending = b""
+    deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
-        ready, _, _ = select.select([proc.stdout], [], [], max(0.0, deadline - time.monotonic()))
+        ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
         if not ready:
             break
-        line = proc.stdout.readline()
-        if not line:   # exited
+        chunk = os.read(fd, 65536)
+        if not chunk:   # exited
             break
-        vehicle.banner.append(line.rstrip("\n"))
-        if line.startswith(READY_PREFIX):
-            return vehicle
+        pending += chunk
+        *lines, pending = pending.split(b"\n")
+        for raw in lines:
+            line = raw.decode("utf-8", errors="replace")
+            vehicle.banner.append(line)
+            if line.startswith(READY_PREFIX):
+                return vehicle
     code, rest = vehicle.stop()
-    raise RuntimeError(f"mavquad run did not become ready (exit {code}):\n" + "\n".join(vehicle.banner) + rest)
+    raise RuntimeError(f"mavquad run did not become ready (exit {code}):\n" + "\n".join(vehicle.banner) + "\n" + rest)
 
 
 @pytest.fixture
