@@ -1,0 +1,426 @@
+"""The zenoh mirror end to end: `mavquad run` in its own process, zenoh sessions
+in other processes (tools/zenoh_listen.py, tools/zenoh_fly.py, a small probe
+script, `mavquad router`), pymavlink on the API link in this process. No zenoh
+session ever opens in the pytest process itself (nothing to hang at exit, and
+nothing forks after a session exists).
+
+Instances 20-29 (zenoh peers on 7467-7476, router on 7479), multicast scouting
+off everywhere, loopback only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")   # before pymavlink: the vehicle speaks MAVLink 2
+from pymavlink import mavutil  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+ROUTER_EP = "tcp/127.0.0.1:7479"
+ATTITUDE_HZ = 50.0
+LOCAL_POSITION_HZ = 30.0
+
+
+def peer_ep(instance: int) -> str:
+    return f"tcp/127.0.0.1:{7447 + instance}"
+
+
+# ---- the vehicle under test -------------------------------------------------------
+
+READY_PREFIX = "mavquad ready:"
+START_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 10.0
+
+
+@dataclass
+class Vehicle:
+    """`mavquad run` in its own process group; a thread drains its output (so
+    the pipe never fills and stalls the loop) and keeps every line."""
+
+    instance: int
+    process: subprocess.Popen
+    lines: list[str] = field(default_factory=list)
+    ready: threading.Event = field(default_factory=threading.Event)
+    reader: threading.Thread | None = None
+
+    @property
+    def sysid(self) -> int:
+        return 1 + self.instance
+
+    @property
+    def api_destination(self) -> int:
+        return 14540 + self.instance
+
+    @property
+    def banner(self) -> list[str]:
+        return list(self.lines)
+
+    def _read(self) -> None:
+        for line in self.process.stdout:      # ends at EOF, when the vehicle exits
+            self.lines.append(line.rstrip("\n"))
+            if line.startswith(READY_PREFIX):
+                self.ready.set()
+        self.ready.set()
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> tuple[int | None, str]:
+        """SIGTERM (a clean stop); SIGKILL the group if it hangs. (exit code, all output)."""
+        if self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGTERM)
+        try:
+            self.process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait(timeout_s)
+        if self.reader is not None:
+            self.reader.join(timeout_s)
+        return self.process.returncode, "\n".join(self.lines)
+
+
+def start_vehicle(instance: int, speed: float, extra: list[str] | None = None) -> Vehicle:
+    cmd = [sys.executable, "-u", "-m", "gcs_bridge.cli", "run", "--instance", str(instance),
+           "--speed", str(speed), *(extra or [])]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    v = Vehicle(instance, proc)
+    v.reader = threading.Thread(target=v._read, daemon=True)
+    v.reader.start()
+    if not v.ready.wait(START_TIMEOUT_S) or proc.poll() is not None:
+        code, out = v.stop()
+        raise RuntimeError(f"mavquad run did not become ready (exit {code}):\n{out}")
+    return v
+
+
+@pytest.fixture
+def mavquad_vehicle():
+    """``mavquad_vehicle(instance, speed=..., extra=[...])``: started, always stopped at the end."""
+    started: list[Vehicle] = []
+
+    def factory(instance: int, *, speed: float = 2, extra: list[str] | None = None, zenoh: bool = True) -> Vehicle:
+        v = start_vehicle(instance, speed, extra)
+        started.append(v)
+        return v
+
+    yield factory
+    for v in started:
+        v.stop()
+
+
+# ---- helpers: processes that hold the zenoh sessions -----------------------------
+
+
+def spawn(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-u", *args], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def finish(proc: subprocess.Popen, timeout_s: float = 30.0) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=10)
+    return proc.returncode, out, err
+
+
+def listen(connect: list[str], key: str, duration_s: float, *, mode: str = "peer") -> subprocess.Popen:
+    args = ["tools/zenoh_listen.py", "--json", "--key", key, "--duration", str(duration_s), "--mode", mode]
+    for ep in connect:
+        args += ["--connect", ep]
+    return spawn(args)
+
+
+def json_lines(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+
+
+PROBE = r'''
+import json, sys, time, zenoh
+spec = json.loads(sys.argv[1])
+conf = zenoh.Config()
+conf.insert_json5("mode", json.dumps(spec.get("mode", "peer")))
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("listen/endpoints", "[]")
+conf.insert_json5("connect/endpoints", json.dumps(spec["connect"]))
+acks = []
+with zenoh.open(conf) as s:
+    sub = s.declare_subscriber(spec["base"] + "/cmd/ack", lambda smp: acks.append(json.loads(smp.payload.to_bytes())))
+    time.sleep(1.0)
+    for op, key, payload in spec["ops"]:
+        if op == "put":
+            s.put(spec["base"] + "/" + key, payload.encode("latin-1"))
+            time.sleep(0.05)
+        else:
+            kw = {} if payload is None else {"payload": payload.encode("latin-1")}
+            replies = []
+            for r in s.get(spec["base"] + "/" + key, timeout=3.0, **kw):
+                if r.ok is not None:
+                    replies.append(json.loads(r.ok.payload.to_bytes()))
+                else:
+                    replies.append({"error": r.err.payload.to_string()})
+            print(json.dumps({"get": key, "replies": replies}), flush=True)
+    time.sleep(1.0)
+    sub.undeclare()
+for a in acks:
+    print(json.dumps({"ack": a}), flush=True)
+'''
+
+
+def probe(connect: list[str], base: str, ops: list, timeout_s: float = 60.0) -> tuple[list[dict], list[dict]]:
+    """Run PROBE in its own process: (get replies, acks seen on cmd/ack)."""
+    proc = spawn(["-c", PROBE, json.dumps({"connect": connect, "base": base, "ops": ops})])
+    code, out, err = finish(proc, timeout_s)
+    assert code == 0, err
+    lines = json_lines(out)
+    return [x for x in lines if "get" in x], [x["ack"] for x in lines if "ack" in x]
+
+
+class MavlinkApi:
+    """pymavlink on the vehicle's API destination port (where the API link sends)."""
+
+    def __init__(self, vehicle) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{vehicle.api_destination}", dialect="common")
+
+    def collect(self, seconds: float, types: tuple[str, ...]) -> list[tuple[float, object]]:
+        out = []
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            msg = self.conn.recv_match(type=list(types), blocking=True, timeout=0.2)
+            if msg is not None:
+                out.append((time.monotonic(), msg))
+        return out
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+@pytest.fixture
+def mavlink_api():
+    opened = []
+
+    def factory(vehicle) -> MavlinkApi:
+        m = MavlinkApi(vehicle)
+        opened.append(m)
+        return m
+
+    yield factory
+    for m in opened:
+        m.close()
+
+
+@pytest.fixture
+def processes():
+    """Processes a test starts (router, subscribers); killed if still running at the end."""
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.communicate(timeout=10)
+
+
+def start_router(processes: list) -> subprocess.Popen:
+    router = spawn(["-m", "gcs_bridge.cli", "router", "--listen", ROUTER_EP])
+    processes.append(router)
+    line = router.stdout.readline()
+    assert "listening on " + ROUTER_EP in line, line + router.stderr.read()
+    return router
+
+
+def sim_rate_hz(times_ms: list[int]) -> float:
+    times = sorted(set(times_ms))
+    return (len(times) - 1) / ((times[-1] - times[0]) / 1000.0)
+
+
+def fields(msg) -> dict:
+    d = msg.to_dict()
+    del d["mavpackettype"]
+    return d
+
+
+# ---- telemetry ---------------------------------------------------------------------
+
+
+def test_attitude_and_position_at_the_api_rates_with_the_mavlink_values(mavquad_vehicle, mavlink_api):
+    v = mavquad_vehicle(20, speed=5, zenoh=True)
+    api = mavlink_api(v)
+    sub = listen([peer_ep(20)], "mavquad/21/*", duration_s=6.0)
+    mav = api.collect(6.5, ("ATTITUDE", "LOCAL_POSITION_NED"))
+    code, out, err = finish(sub)
+    assert code == 0, err
+    samples = [x for x in json_lines(out) if "payload" in x]
+
+    zenoh_by = {"attitude": {}, "local_position_ned": {}}
+    for s in samples:
+        topic = s["key"].rsplit("/", 1)[-1]
+        if topic in zenoh_by:
+            zenoh_by[topic][s["payload"]["time_boot_ms"]] = s["payload"]
+    # nominal rates, counted in simulated time
+    assert sim_rate_hz(list(zenoh_by["attitude"])) == pytest.approx(ATTITUDE_HZ, rel=0.10)
+    assert sim_rate_hz(list(zenoh_by["local_position_ned"])) == pytest.approx(LOCAL_POSITION_HZ, rel=0.10)
+    assert len(zenoh_by["attitude"]) > 3 * ATTITUDE_HZ
+
+    # same numbers as MAVLink for the same time_boot_ms
+    matched = 0
+    for _, msg in mav:
+        topic = msg.get_type().lower()
+        z = zenoh_by[topic].get(msg.time_boot_ms)
+        if z is not None:
+            assert z == fields(msg), topic
+            matched += 1
+    assert matched > 100, f"only {matched} samples in common"
+
+
+def test_swarm_through_a_router_with_everyone_in_client_mode(mavquad_vehicle, processes):
+    start_router(processes)
+    client = ["--zenoh-mode", "client", "--zenoh-connect", ROUTER_EP]
+    mavquad_vehicle(23, speed=2, zenoh=True, extra=client)
+    mavquad_vehicle(24, speed=2, zenoh=True, extra=client)
+    sub = listen([ROUTER_EP], "mavquad/*/attitude", duration_s=3.0, mode="client")
+    code, out, err = finish(sub)
+    assert code == 0, err
+    keys = {s["key"] for s in json_lines(out) if "payload" in s}
+    assert keys == {"mavquad/24/attitude", "mavquad/25/attitude"}
+
+
+def test_liveliness_follows_the_vehicle_and_status_answers_a_get(mavquad_vehicle, processes):
+    sub = listen([peer_ep(21)], "mavquad/22/heartbeat", duration_s=12.0)
+    processes.append(sub)
+    time.sleep(1.0)
+    v = mavquad_vehicle(21, speed=2, zenoh=True)
+    gets, _ = probe([peer_ep(21)], "mavquad/22", [["get", "status", None]])
+    status = gets[0]["replies"][0]
+    assert status["sysid"] == 22 and status["mode"] == "HOLD" and status["armed"] is False
+    assert status["landed_state"] == "ON_GROUND" and status["time_boot_ms"] > 0
+    assert set(status) >= {"position_ned_m", "velocity_ned_mps", "attitude", "battery", "setpoint", "counters"}
+    assert status["counters"]["zenoh"]["status_queries"] >= 1
+    time.sleep(1.0)
+    code, _ = v.stop()
+    assert code == 0
+    code, out, err = finish(sub)
+    alive = [x["alive"] for x in json_lines(out) if x.get("key") == "mavquad/22/alive"]
+    assert alive == [True, False], out
+
+
+# ---- commands ------------------------------------------------------------------------
+
+
+def test_zenoh_velocity_commands_fly_the_vehicle_north(mavquad_vehicle, mavlink_api):
+    v = mavquad_vehicle(22, speed=5, zenoh=True)
+    api = mavlink_api(v)
+    fly = spawn(["tools/zenoh_fly.py", "--sysid", "23", "--connect", peer_ep(22),
+                 "--altitude", "2", "--speed", "2", "--seconds", "3", "--timeout", "90"])
+    positions = []
+    deadline = time.monotonic() + 100
+    while fly.poll() is None and time.monotonic() < deadline:
+        positions += [m for _, m in api.collect(0.5, ("LOCAL_POSITION_NED",))]
+    code, out, err = finish(fly)
+    assert code == 0, out + err
+    assert "OFFBOARD" in out and "landed" in out
+    assert max(p.x for p in positions) > 3.0               # moved north, seen over MAVLink
+    assert max(p.vx for p in positions) > 1.5
+    assert max(-p.z for p in positions) > 1.5              # it did take off
+    assert abs(max(abs(p.y) for p in positions)) < 0.5     # and went north, not east
+
+
+def test_bad_commands_are_rejected_with_a_reason(mavquad_vehicle):
+    mavquad_vehicle(25, speed=2, zenoh=True)
+    ops = [
+        ["put", "cmd/velocity", "{not json"],
+        ["put", "cmd/velocity", '{"vx": NaN, "id": 1}'],
+        ["put", "cmd/velocity", '{"vx": 100, "id": 2}'],
+        ["put", "cmd/mode", '{"mode": "ACRO", "id": 3}'],
+        ["put", "cmd/arm", '{"arm": "yes"}'],
+        ["put", "cmd/velocity", "\xff\xfe"],
+        ["put", "cmd/selfdestruct", "{}"],
+        ["get", "cmd/takeoff", '{"altitude": -5}'],
+        ["get", "status", None],
+    ]
+    gets, acks = probe([peer_ep(25)], "mavquad/26", ops)
+    assert len(acks) == 8 and not any(a["accepted"] for a in acks)
+    by_id = {a.get("id"): a for a in acks}
+    assert "NaN is not a finite number" in by_id[1]["reason"]
+    assert by_id[2]["result"] == "DENIED" and by_id[2]["reason"]          # the vehicle's speed limit
+    assert "unknown mode 'ACRO'" in by_id[3]["reason"]
+    reasons = " | ".join(a["reason"] for a in acks)
+    assert "invalid JSON" in reasons and "true or false" in reasons and "not UTF-8" in reasons
+    unknown = [a for a in acks if a["command"] == "selfdestruct"][0]
+    assert unknown["result"] == "UNSUPPORTED"
+    takeoff = gets[0]["replies"][0]
+    assert takeoff["command"] == "takeoff" and takeoff["accepted"] is False and takeoff["reason"]
+    counters = gets[1]["replies"][0]["counters"]["zenoh"]
+    assert counters["commands"] == 8 and counters["commands_accepted"] == 0
+    assert counters["commands_malformed"] + counters["commands_denied"] == 8
+
+
+# ---- failure does not reach the flight ------------------------------------------------
+
+
+def wall_rate_and_gap(samples: list[tuple[float, object]]) -> tuple[float, float]:
+    times = [t for t, _ in samples]
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    return (len(times) - 1) / (times[-1] - times[0]), max(gaps)
+
+
+@pytest.mark.parametrize("victim", ["router", "subscriber"])
+def test_killing_the_router_or_a_subscriber_does_not_disturb_mavlink(victim, mavquad_vehicle, mavlink_api, processes):
+    instance = 26 if victim == "router" else 27
+    sysid = instance + 1
+    if victim == "router":
+        start_router(processes)
+        v = mavquad_vehicle(instance, speed=2, zenoh=True, extra=["--zenoh-mode", "client", "--zenoh-connect", ROUTER_EP])
+        sub = listen([ROUTER_EP], f"mavquad/{sysid}/*", duration_s=60.0, mode="client")
+    else:
+        v = mavquad_vehicle(instance, speed=2, zenoh=True)
+        sub = listen([peer_ep(instance)], f"mavquad/{sysid}/*", duration_s=60.0)
+    processes.append(sub)
+    api = mavlink_api(v)
+    before = api.collect(3.0, ("ATTITUDE",))
+    target = processes[0] if victim == "router" else sub
+    os.killpg(target.pid, signal.SIGKILL)
+    after = api.collect(4.0, ("ATTITUDE",))
+    rate_before, _ = wall_rate_and_gap(before)
+    rate_after, gap_after = wall_rate_and_gap(after)
+    assert rate_before == pytest.approx(ATTITUDE_HZ * 2, rel=0.10)
+    assert rate_after == pytest.approx(rate_before, rel=0.10)
+    assert gap_after < 0.25, f"MAVLink paused {gap_after:.2f} s after the {victim} died"
+    assert sim_rate_hz([m.time_boot_ms for _, m in after]) == pytest.approx(ATTITUDE_HZ, rel=0.10)
+    t0 = time.monotonic()
+    code, out = v.stop()
+    assert code == 0, out
+    assert time.monotonic() - t0 < 5.0
+    if victim == "router":
+        assert "lost the router" in out
+
+
+def test_a_busy_zenoh_port_leaves_the_vehicle_flying_without_zenoh(mavquad_vehicle, mavlink_api, processes):
+    # something else already listens on instance 28's zenoh port
+    squatter = spawn(["-c", "import socket, time; s = socket.socket(); s.bind(('127.0.0.1', 7475)); s.listen(); "
+                            "print('up', flush=True); time.sleep(60)"])
+    processes.append(squatter)
+    assert squatter.stdout.readline().strip() == "up"
+    v = mavquad_vehicle(28, speed=2, zenoh=True)
+    assert any("zenoh: cannot start" in line and "flies on without zenoh" in line for line in v.banner), v.banner
+    api = mavlink_api(v)
+    assert len(api.collect(1.5, ("ATTITUDE",))) > 100
+    code, _ = v.stop()
+    assert code == 0
+
+
+def test_a_client_whose_router_comes_later_joins_it(mavquad_vehicle, processes):
+    v = mavquad_vehicle(29, speed=2, zenoh=True, extra=["--zenoh-mode", "client", "--zenoh-connect", ROUTER_EP])
+    assert any("no router reachable" in line for line in v.banner), v.banner
+    start_router(processes)
+    sub = listen([ROUTER_EP], "mavquad/30/attitude", duration_s=4.0, mode="client")
+    code, out, err = finish(sub)
+    assert code == 0, err
+    assert len([s for s in json_lines(out) if "payload" in s]) > 50
