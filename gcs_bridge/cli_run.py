@@ -119,7 +119,8 @@ def _banner(args, sysid: int, plans, speed: float | None) -> list[str]:
         "connect with:",
         f"  QGroundControl: nothing to type, it listens on UDP {GCS_DESTINATION_PORT}",
         f"  MAVProxy:       mavproxy.py --master=udpin:127.0.0.1:{GCS_DESTINATION_PORT}",
-        f"  MAVSDK:         await System().connect(system_address=\"udpin://127.0.0.1:{api_dest}\")",
+        f"  MAVSDK:         udpin://127.0.0.1:{api_dest}  (mavsdk 4: Mavsdk(cfg).add_any_connection(...);"
+        f" mavsdk<4: System().connect(system_address=...))",
         f"  pymavlink:      mavutil.mavlink_connection(\"udpin:127.0.0.1:{api_dest}\")",
         f"  or send to the vehicle's own port: mavutil.mavlink_connection(\"udpout:127.0.0.1:{API_BIND_PORT + n}\")",
     ]
