@@ -101,11 +101,14 @@ def start_vehicle(instance: int, speed: float, extra: list[str] | None = None) -
 
 
 @pytest.fixture
-def mavquad_vehicle():
-    """``mavquad_vehicle(instance, speed=..., extra=[...])``: started, always stopped at the end."""
+def zenoh_vehicle():
+    """``zenoh_vehicle(instance, speed=..., extra=[...])``: `mavquad run` with its zenoh
+    mirror, always stopped at the end. Unlike conftest's ``mavquad_vehicle`` it keeps
+    draining the output after the ready line: these tests read what the mirror
+    says later ("lost the router"), and a pipe nobody reads would stall the loop."""
     started: list[Vehicle] = []
 
-    def factory(instance: int, *, speed: float = 2, extra: list[str] | None = None, zenoh: bool = True) -> Vehicle:
+    def factory(instance: int, *, speed: float = 2, extra: list[str] | None = None) -> Vehicle:
         v = start_vehicle(instance, speed, extra)
         started.append(v)
         return v
@@ -250,8 +253,8 @@ def fields(msg) -> dict:
 # ---- telemetry ---------------------------------------------------------------------
 
 
-def test_attitude_and_position_at_the_api_rates_with_the_mavlink_values(mavquad_vehicle, mavlink_api):
-    v = mavquad_vehicle(20, speed=5, zenoh=True)
+def test_attitude_and_position_at_the_api_rates_with_the_mavlink_values(zenoh_vehicle, mavlink_api):
+    v = zenoh_vehicle(20, speed=5)
     api = mavlink_api(v)
     sub = listen([peer_ep(20)], "mavquad/21/*", duration_s=6.0)
     mav = api.collect(6.5, ("ATTITUDE", "LOCAL_POSITION_NED"))
@@ -280,11 +283,11 @@ def test_attitude_and_position_at_the_api_rates_with_the_mavlink_values(mavquad_
     assert matched > 100, f"only {matched} samples in common"
 
 
-def test_swarm_through_a_router_with_everyone_in_client_mode(mavquad_vehicle, processes):
+def test_swarm_through_a_router_with_everyone_in_client_mode(zenoh_vehicle, processes):
     start_router(processes)
     client = ["--zenoh-mode", "client", "--zenoh-connect", ROUTER_EP]
-    mavquad_vehicle(23, speed=2, zenoh=True, extra=client)
-    mavquad_vehicle(24, speed=2, zenoh=True, extra=client)
+    zenoh_vehicle(23, speed=2, extra=client)
+    zenoh_vehicle(24, speed=2, extra=client)
     sub = listen([ROUTER_EP], "mavquad/*/attitude", duration_s=3.0, mode="client")
     code, out, err = finish(sub)
     assert code == 0, err
@@ -292,11 +295,11 @@ def test_swarm_through_a_router_with_everyone_in_client_mode(mavquad_vehicle, pr
     assert keys == {"mavquad/24/attitude", "mavquad/25/attitude"}
 
 
-def test_liveliness_follows_the_vehicle_and_status_answers_a_get(mavquad_vehicle, processes):
+def test_liveliness_follows_the_vehicle_and_status_answers_a_get(zenoh_vehicle, processes):
     sub = listen([peer_ep(21)], "mavquad/22/heartbeat", duration_s=12.0)
     processes.append(sub)
     time.sleep(1.0)
-    v = mavquad_vehicle(21, speed=2, zenoh=True)
+    v = zenoh_vehicle(21, speed=2)
     gets, _ = probe([peer_ep(21)], "mavquad/22", [["get", "status", None]])
     status = gets[0]["replies"][0]
     assert status["sysid"] == 22 and status["mode"] == "HOLD" and status["armed"] is False
@@ -314,8 +317,8 @@ def test_liveliness_follows_the_vehicle_and_status_answers_a_get(mavquad_vehicle
 # ---- commands ------------------------------------------------------------------------
 
 
-def test_zenoh_velocity_commands_fly_the_vehicle_north(mavquad_vehicle, mavlink_api):
-    v = mavquad_vehicle(22, speed=5, zenoh=True)
+def test_zenoh_velocity_commands_fly_the_vehicle_north(zenoh_vehicle, mavlink_api):
+    v = zenoh_vehicle(22, speed=5)
     api = mavlink_api(v)
     fly = spawn(["tools/zenoh_fly.py", "--sysid", "23", "--connect", peer_ep(22),
                  "--altitude", "2", "--speed", "2", "--seconds", "3", "--timeout", "90"])
@@ -332,8 +335,8 @@ def test_zenoh_velocity_commands_fly_the_vehicle_north(mavquad_vehicle, mavlink_
     assert abs(max(abs(p.y) for p in positions)) < 0.5     # and went north, not east
 
 
-def test_bad_commands_are_rejected_with_a_reason(mavquad_vehicle):
-    mavquad_vehicle(25, speed=2, zenoh=True)
+def test_bad_commands_are_rejected_with_a_reason(zenoh_vehicle):
+    zenoh_vehicle(25, speed=2)
     ops = [
         ["put", "cmd/velocity", "{not json"],
         ["put", "cmd/velocity", '{"vx": NaN, "id": 1}'],
@@ -372,15 +375,15 @@ def wall_rate_and_gap(samples: list[tuple[float, object]]) -> tuple[float, float
 
 
 @pytest.mark.parametrize("victim", ["router", "subscriber"])
-def test_killing_the_router_or_a_subscriber_does_not_disturb_mavlink(victim, mavquad_vehicle, mavlink_api, processes):
+def test_killing_the_router_or_a_subscriber_does_not_disturb_mavlink(victim, zenoh_vehicle, mavlink_api, processes):
     instance = 26 if victim == "router" else 27
     sysid = instance + 1
     if victim == "router":
         start_router(processes)
-        v = mavquad_vehicle(instance, speed=2, zenoh=True, extra=["--zenoh-mode", "client", "--zenoh-connect", ROUTER_EP])
+        v = zenoh_vehicle(instance, speed=2, extra=["--zenoh-mode", "client", "--zenoh-connect", ROUTER_EP])
         sub = listen([ROUTER_EP], f"mavquad/{sysid}/*", duration_s=60.0, mode="client")
     else:
-        v = mavquad_vehicle(instance, speed=2, zenoh=True)
+        v = zenoh_vehicle(instance, speed=2)
         sub = listen([peer_ep(instance)], f"mavquad/{sysid}/*", duration_s=60.0)
     processes.append(sub)
     api = mavlink_api(v)
@@ -402,13 +405,13 @@ def test_killing_the_router_or_a_subscriber_does_not_disturb_mavlink(victim, mav
         assert "lost the router" in out
 
 
-def test_a_busy_zenoh_port_leaves_the_vehicle_flying_without_zenoh(mavquad_vehicle, mavlink_api, processes):
+def test_a_busy_zenoh_port_leaves_the_vehicle_flying_without_zenoh(zenoh_vehicle, mavlink_api, processes):
     # something else already listens on instance 28's zenoh port
     squatter = spawn(["-c", "import socket, time; s = socket.socket(); s.bind(('127.0.0.1', 7475)); s.listen(); "
                             "print('up', flush=True); time.sleep(60)"])
     processes.append(squatter)
     assert squatter.stdout.readline().strip() == "up"
-    v = mavquad_vehicle(28, speed=2, zenoh=True)
+    v = zenoh_vehicle(28, speed=2)
     assert any("zenoh: cannot start" in line and "flies on without zenoh" in line for line in v.banner), v.banner
     api = mavlink_api(v)
     assert len(api.collect(1.5, ("ATTITUDE",))) > 100
@@ -416,8 +419,8 @@ def test_a_busy_zenoh_port_leaves_the_vehicle_flying_without_zenoh(mavquad_vehic
     assert code == 0
 
 
-def test_a_client_whose_router_comes_later_joins_it(mavquad_vehicle, processes):
-    v = mavquad_vehicle(29, speed=2, zenoh=True, extra=["--zenoh-mode", "client", "--zenoh-connect", ROUTER_EP])
+def test_a_client_whose_router_comes_later_joins_it(zenoh_vehicle, processes):
+    v = zenoh_vehicle(29, speed=2, extra=["--zenoh-mode", "client", "--zenoh-connect", ROUTER_EP])
     assert any("no router reachable" in line for line in v.banner), v.banner
     start_router(processes)
     sub = listen([ROUTER_EP], "mavquad/30/attitude", duration_s=4.0, mode="client")
