@@ -285,10 +285,8 @@ class MavlinkBridge:
         return self.node.deadline()
 
     def on_timer(self, vehicle) -> None:
-        # Input first, without waiting: when the runtime catches up after a
-        # stall it steps many times between polls, and setpoints must not sit
-        # in the socket for all of that (the offboard watchdog counts sim time).
-        self._receive(vehicle, 0.0)
+        # (while the runtime catches up it polls every control step, so input
+        # does not wait for the backlog)
         now = vehicle.time_s
         self._deliver(self.node.events(vehicle.drain_events()))
         self._deliver(self.node.on_timer(now, vehicle.snapshot()))

@@ -260,7 +260,7 @@ class FlightModes:
         self._detect_landing(now, est, pv)
         if self.mode is FlightMode.OFFBOARD and now - self._setpoint_time_s > pv["COM_OF_LOSS_T"]:
             self._enter(FlightMode.HOLD, now, est)
-            self._event(now, Severity.WARNING, "Failsafe: offboard setpoints lost, switching to HOLD")
+            self._event(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
         if not self.armed:
             self.landed_state = LandedState.ON_GROUND if self.landed else LandedState.IN_AIR
             return None
@@ -279,7 +279,8 @@ class FlightModes:
                     self._event(now, Severity.INFO, "Takeoff detected")
             elif self.armed:
                 delay = pv["COM_DISARM_LAND"] if self._took_off_since_arming else pv["COM_DISARM_PRFLT"]
-                since = max(self._landed_since_s or now, self._armed_since_s)
+                landed_at = now if self._landed_since_s is None else self._landed_since_s
+                since = max(landed_at, self._armed_since_s)
                 if delay >= 0.0 and now - since >= delay:
                     self._disarm(now, "Disarmed by auto disarm on the ground")
             return

@@ -109,7 +109,8 @@ class Runtime:
                 target = v.steps + max(1, round(FREE_RUN_POLL_S / dt))
             else:
                 now = self.clock()
-                due = anchor_step + int((now - anchor_wall) * self.speed / dt)
+                # (+1e-6 step: wall times computed from step counts must map back to them)
+                due = anchor_step + int((now - anchor_wall) * self.speed / dt + 1e-6)
                 behind_s = (due - v.steps) * dt / self.speed
                 if behind_s > MAX_CATCH_UP_S:
                     stalls += 1
@@ -120,10 +121,16 @@ class Runtime:
                 target = due
             if end_step is not None:
                 target = min(target, end_step)
+            k = v.steps_per_control
             while v.steps < target:
                 v.step()
                 if v.time_s + 1e-12 >= self._next_deadline():
                     self._run_timers()
+                if v.steps % k == 0 and v.steps < target:
+                    # catching up: look at the sockets before each further
+                    # control step, so input is not held back by the backlog
+                    for p in self.ports:
+                        p.poll(v, 0.0)
             if self._stop or (end_step is not None and v.steps >= end_step):
                 break
             if self.speed is None:

@@ -1,0 +1,128 @@
+"""Pacing: simulated time is the master clock; the wall clock only paces it."""
+
+import hashlib
+import struct
+
+import pytest
+
+from vehicle.interface import Arm, FlightMode, SetMode, Setpoint, SetpointCommand, Takeoff
+from vehicle.runtime import MAX_CATCH_UP_S, Runtime
+from vehicle.sim import Vehicle, Wind
+
+
+class ScriptedInputs:
+    """A Port that delivers commands at given simulated times (timed inputs)."""
+
+    def __init__(self, script):
+        self.script = sorted(script, key=lambda x: x[0])
+        self.i = 0
+        self.results = []
+
+    def deadline(self):
+        return self.script[self.i][0] if self.i < len(self.script) else None
+
+    def on_timer(self, vehicle):
+        while self.i < len(self.script) and self.script[self.i][0] <= vehicle.time_s + 1e-12:
+            self.results.append((vehicle.time_s, vehicle.submit(self.script[self.i][1])))
+            self.i += 1
+
+    def poll(self, vehicle, timeout_s):
+        pass
+
+    def close(self):
+        pass
+
+
+def script():
+    s = [(0.1, Arm()), (0.2, Takeoff(altitude_m=2.0))]
+    for k in range(20):                                   # 20 Hz offboard stream from t = 1.0
+        s.append((1.0 + 0.05 * k, SetpointCommand(Setpoint(velocity_mps=(1.0, 0.5, 0.0), yaw_rate_radps=0.3))))
+    s.append((1.3, SetMode(FlightMode.OFFBOARD)))
+    return s
+
+
+def fingerprint(v):
+    return hashlib.sha256(struct.pack(f"{len(v.plant.state)}d", *v.plant.state)).hexdigest()
+
+
+def run(speed, seconds=2.0):
+    v = Vehicle(wind=Wind(mean_ned_mps=(0.5, -0.3, 0.0), gust_std_mps=0.8, seed=42))
+    port = ScriptedInputs(script())
+    stats = Runtime(v, [port], speed=speed, duration_s=seconds).run()
+    return v, port, stats
+
+
+def test_bit_identical_at_1x_10x_and_free_running():
+    runs = {speed: run(speed) for speed in (1.0, 10.0, None)}
+    prints = {speed: fingerprint(v) for speed, (v, _, _) in runs.items()}
+    assert len(set(prints.values())) == 1, prints
+    for v, port, stats in runs.values():
+        assert stats.sim_time_s == pytest.approx(2.0)
+        assert [r.accepted for _, r in port.results] == [True] * len(port.results)
+        assert v.snapshot().mode is FlightMode.OFFBOARD
+
+
+def test_commands_land_at_their_simulated_instant():
+    _, port, _ = run(None)
+    for (t, _), (t_script, _) in zip(port.results, sorted(script(), key=lambda x: x[0])):
+        assert t == pytest.approx(t_script, abs=1e-9)
+
+
+def test_realtime_pacing_tracks_the_wall_clock():
+    _, _, stats = run(1.0, seconds=1.0)
+    assert stats.sim_time_s == pytest.approx(1.0)
+    assert stats.wall_time_s >= 1.0 - 0.01               # never ahead of the wall clock
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+class AdvancingPort:
+    """Moves a fake wall clock in poll(), as real waiting would, with one long stall."""
+
+    def __init__(self, clock, stall_at_s, stall_s):
+        self.clock, self.stall_at, self.stall = clock, stall_at_s, stall_s
+        self.stalled = False
+
+    def deadline(self):
+        return None
+
+    def on_timer(self, vehicle):
+        pass
+
+    def poll(self, vehicle, timeout_s):
+        self.clock.t += timeout_s
+        if not self.stalled and vehicle.time_s >= self.stall_at:
+            self.stalled = True
+            self.clock.t += self.stall
+
+    def close(self):
+        pass
+
+
+def test_short_stall_is_caught_up_with_fixed_steps():
+    clock = FakeClock()
+    v = Vehicle()
+    stats = Runtime(v, [AdvancingPort(clock, 0.5, 0.3)], speed=1.0, duration_s=2.0, clock=clock).run()
+    assert stats.stalls == 0
+    assert stats.steps == 2000                            # all steps taken, none longer
+    assert clock.t - 100.0 == pytest.approx(2.0, abs=0.005)   # back on the wall-clock schedule
+
+
+def test_long_stall_re_anchors_and_is_counted():
+    clock = FakeClock()
+    v = Vehicle()
+    stats = Runtime(v, [AdvancingPort(clock, 0.5, MAX_CATCH_UP_S + 4.0)], speed=1.0, duration_s=2.0,
+                    clock=clock).run()
+    assert stats.stalls == 1
+    assert stats.sim_time_s == pytest.approx(2.0)
+
+
+def test_speed_must_be_positive():
+    with pytest.raises(ValueError):
+        Runtime(Vehicle(), [], speed=0.0)
