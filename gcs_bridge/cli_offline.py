@@ -87,6 +87,8 @@ def run_bench_command(args: argparse.Namespace) -> int:
     print(f"vehicle step (modes + controller + plant, measured):         {result['vehicle_step_us']:.1f} us")
     print(f"real-time factor (free-running, one vehicle):                {result['realtime_factor']:.1f}x")
     for key, label in (("runtime_cpu_percent", "CPU of one core at 1x with MAVLink (%)"),
+                       ("telemetry_messages", "telemetry messages received by the client"),
+                       ("setpoints_applied_next_step_percent", "setpoints applied by the next control step (%)"),
                        ("pacing_drift_ms", "pacing drift over the run (ms)"),
                        ("setpoint_latency_control_steps", "setpoint applied after (control steps, max)")):
         if key in result:

@@ -53,6 +53,18 @@ def test_takeoff_uses_the_parameter_when_no_altitude_is_given():
     assert v.snapshot().landed_state is LandedState.IN_AIR
 
 
+def test_takeoff_below_the_minimum_is_raised_to_mis_takeoff_alt_as_px4_does():
+    v = Vehicle()
+    v.submit(Arm())
+    assert v.submit(Takeoff(altitude_m=-485.0)).accepted      # e.g. an AMSL altitude below home
+    assert any("Using minimum takeoff altitude: 2.50 m" in e.text for e in v.drain_events())
+    v.run_for(8.0)
+    assert v.snapshot().altitude_m == pytest.approx(2.5, abs=0.1)
+    r = v.submit(Takeoff(altitude_m=float("nan")))
+    assert r.result is Result.DENIED and "not finite" in r.reason
+    assert v.submit(Takeoff(altitude_m=1e6)).result is Result.DENIED
+
+
 def test_takeoff_denied_while_disarmed():
     r = Vehicle().submit(Takeoff())
     assert r.result is Result.DENIED and "disarmed" in r.reason

@@ -115,11 +115,18 @@ class FlightModes:
             self._disarm(now, "Disarmed by command" + (" (forced in flight)" if not self.landed else ""))
             return CommandResult(Result.ACCEPTED)
         if isinstance(command, Takeoff):
-            alt = pv["MIS_TAKEOFF_ALT"] if command.altitude_m is None else command.altitude_m
-            if not math.isfinite(alt) or alt <= 0.0 or alt > pv["MQ_ALT_MAX"]:
-                return CommandResult(Result.DENIED, f"Takeoff denied: altitude {alt:g} m outside (0, {pv['MQ_ALT_MAX']:g}]")
+            alt_min = pv["MIS_TAKEOFF_ALT"]
+            alt = alt_min if command.altitude_m is None else command.altitude_m
+            if not math.isfinite(alt) or alt > pv["MQ_ALT_MAX"]:
+                return CommandResult(Result.DENIED, f"Takeoff denied: altitude {alt:g} m above MQ_ALT_MAX {pv['MQ_ALT_MAX']:g}"
+                                     if math.isfinite(alt) else "Takeoff denied: altitude is not finite")
             if not self.armed:
                 return CommandResult(Result.DENIED, "Takeoff denied: vehicle is disarmed")
+            if alt < alt_min:
+                # PX4 (navigator/takeoff.cpp): a target below home + MIS_TAKEOFF_ALT is raised to it
+                if alt < alt_min - 0.1:
+                    self._event(now, Severity.WARNING, f"Using minimum takeoff altitude: {alt_min:.2f} m")
+                alt = alt_min
             self._takeoff_alt_m = alt
             self._enter(FlightMode.TAKEOFF, now, est)
             return CommandResult(Result.ACCEPTED)

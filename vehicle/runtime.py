@@ -14,6 +14,7 @@ mirror) is anything with the four methods below.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -25,6 +26,8 @@ from vehicle.sim import Vehicle
 MAX_CATCH_UP_S = 1.0
 # In free-running mode, let the ports look at their sockets this often (sim time).
 FREE_RUN_POLL_S = 0.004
+# At real time (or k x), wake at least this often (wall) even when no port has a timer.
+MAX_WAKE_S = 0.02
 
 
 class Port(Protocol):
@@ -122,24 +125,33 @@ class Runtime:
             if end_step is not None:
                 target = min(target, end_step)
             k = v.steps_per_control
+            # deadlines move only when timers run or input arrives: ask once per change
+            next_deadline = self._next_deadline()
             while v.steps < target:
                 v.step()
-                if v.time_s + 1e-12 >= self._next_deadline():
+                if v.time_s + 1e-12 >= next_deadline:
                     self._run_timers()
+                    next_deadline = self._next_deadline()
                 if v.steps % k == 0 and v.steps < target:
                     # catching up: look at the sockets before each further
                     # control step, so input is not held back by the backlog
                     for p in self.ports:
                         p.poll(v, 0.0)
+                    next_deadline = self._next_deadline()
             if self._stop or (end_step is not None and v.steps >= end_step):
                 break
             if self.speed is None:
                 timeout = 0.0
             else:
-                # wake for the next control step: the physics steps in between
-                # cannot use new input, and fewer wake-ups cost less CPU
-                k = v.steps_per_control
-                wake_step = (v.steps // k + 1) * k
+                # Sleep until a port has something due (telemetry), at most
+                # MAX_WAKE_S. Input does not need a timer: the ports' poll
+                # returns when a datagram arrives, the loop then steps up to the
+                # present, and the next control step uses it. Fewer wake-ups
+                # cost less CPU (each one runs on a cold cache).
+                wake_step = v.steps + max(1, round(MAX_WAKE_S * self.speed / dt))
+                dl = self._next_deadline()
+                if dl != float("inf"):
+                    wake_step = max(v.steps + 1, min(wake_step, math.ceil(dl / dt - 1e-6)))
                 next_wall = anchor_wall + (wake_step - anchor_step) * dt / self.speed
                 timeout = max(0.0, next_wall - self.clock())
             for i, p in enumerate(self.ports):
