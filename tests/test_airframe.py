@@ -42,3 +42,15 @@ def test_bad_airframe_is_refused_naming_file_and_parameter(tmp_path, transform, 
 def test_missing_file_is_refused(tmp_path):
     with pytest.raises(AirframeError, match="cannot read airframe file"):
         load_airframe(tmp_path / "nope.toml")
+
+
+def test_the_vehicle_never_starts_with_a_bad_airframe(tmp_path):
+    import subprocess
+    import sys
+
+    p = _write(tmp_path, lambda t: t.replace("inertia_z_kgm2 = 0.0309", "inertia_z_kgm2 = -1"))
+    res = subprocess.run([sys.executable, "-m", "gcs_bridge.cli", "run", "--airframe", str(p), "--no-zenoh",
+                          "--instance", "97", "--duration", "1"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert "frame.inertia_z_kgm2 must be positive" in res.stderr and str(p) in res.stderr
+    assert "mavquad ready" not in res.stdout
