@@ -31,7 +31,13 @@ class Outgoing:
 
 class StatusTextEncoder:
     """Text -> STATUSTEXT messages; longer texts are split into MAVLink 2 chunks
-    (same non-zero id, chunk_seq 0, 1, ...), as the STATUSTEXT spec describes."""
+    (same non-zero id, chunk_seq 0, 1, ...), as the STATUSTEXT spec describes.
+
+    A receiver knows the last chunk by its NUL ("any null character in the text
+    field is taken to mean this was the last chunk"); MAVSDK keeps waiting after
+    a full 50-byte chunk. So a chunked text whose length is a multiple of 50
+    ends with one empty chunk.
+    """
 
     def __init__(self) -> None:
         self._next_id = 1
@@ -43,6 +49,8 @@ class StatusTextEncoder:
         chunk_id = self._next_id
         self._next_id = self._next_id % 0xFFFF + 1
         chunks = [data[i:i + STATUSTEXT_CHUNK] for i in range(0, len(data), STATUSTEXT_CHUNK)]
+        if len(chunks[-1]) == STATUSTEXT_CHUNK:
+            chunks.append(b"")      # the terminating NUL the last full chunk could not carry
         return [mavlink2.MAVLink_statustext_message(int(severity), c, chunk_id, seq) for seq, c in enumerate(chunks)]
 
 

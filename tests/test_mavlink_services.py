@@ -447,6 +447,18 @@ def test_statustext_chunks_long_texts():
     assert [c.chunk_seq for c in chunks] == [0, 1, 2] and len({c.id for c in chunks}) == 1 and chunks[0].id != 0
 
 
+def test_statustext_of_a_multiple_of_50_bytes_ends_with_a_nul_chunk():
+    """A receiver (MAVSDK) emits a chunked text at the first chunk holding a NUL;
+    100 bytes in two full chunks would never be shown."""
+    enc = StatusTextEncoder()
+    chunks = [wire(c) for c in enc.encode(6, "y" * 100)]
+    assert [c.chunk_seq for c in chunks] == [0, 1, 2] and len({c.id for c in chunks}) == 1
+    assert [len(c.text) for c in chunks] == [50, 50, 0]
+    assert "".join(c.text for c in chunks) == "y" * 100
+    (single,) = enc.encode(6, "z" * 50)             # exactly one chunk: id 0 needs no terminator
+    assert single.id == 0
+
+
 def test_rate_limited_notice_summarises_on_its_timer():
     n = RateLimitedNotice(StatusTextEncoder(), interval_s=1.0, what="things rejected")
     assert len(n.offer(4, "bad 1", 0.0)) == 1
