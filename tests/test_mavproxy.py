@@ -42,7 +42,7 @@ SPEED = 2.0
 MAVPROXY = shutil.which("mavproxy.py", path=os.path.dirname(sys.executable)) or shutil.which("mavproxy.py")
 pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy is not installed (pip install -e '.[test]')")
 
-POSITION_RE = re.compile(r"LOCAL_POSITION_NED \{.*?\bx : (\S+), y : (\S+), z : (\S+?)[,}]")
+POSITION_RE = re.compile(r"LOCAL_POSITION_NED \{.*?\btime_boot_ms : (\d+),.*?\bx : (\S+), y : (\S+), z : (\S+?)[,}]")
 
 
 class MavproxySession:
@@ -140,10 +140,25 @@ class Streamer:
         self._thread.join(timeout=2)
 
 
-def position(session: MavproxySession) -> tuple[float, float, float]:
+def position(session: MavproxySession) -> tuple[int, float, float, float]:
+    """The latest LOCAL_POSITION_NED MAVProxy holds: (time_boot_ms, x, y, z)."""
     session.send("status LOCAL_POSITION_NED")
     match = session.expect(POSITION_RE, 5)
-    return tuple(float(x) for x in match.groups())
+    t_ms, x, y, z = match.groups()
+    return int(t_ms), float(x), float(y), float(z)
+
+
+def wait_sim(session: MavproxySession, until_ms: int, wall_s: float = 30.0) -> tuple[int, float, float, float]:
+    """Poll LOCAL_POSITION_NED until the vehicle's own clock reaches until_ms (simulated
+    time, not a wall-clock sleep); bounded in queries and in wall time."""
+    end = time.monotonic() + wall_s
+    for _ in range(int(wall_s / 0.1)):
+        sample = position(session)
+        if sample[0] >= until_ms or time.monotonic() > end:
+            break
+        time.sleep(0.1)                            # pace the queries only
+    assert sample[0] >= until_ms, f"vehicle clock at {sample[0]} ms, wanted {until_ms} ms\n" + session.tail()
+    return sample
 
 
 @pytest.fixture
@@ -180,17 +195,17 @@ def test_mavproxy_params_arm_mode_and_velocity(mavquad_vehicle, mavproxy, tmp_pa
     mp.expect("NAV_TAKEOFF: ACCEPTED", 5)
     mp.expect("Mode TAKEOFF", 5)
     mp.expect("Mode LOITER", 20 / SPEED + 10)   # climb done: PX4 shows HOLD as AUTO.LOITER
-    start_n, start_e, start_d = position(mp)
+    start_ms, start_n, start_e, start_d = position(mp)
     assert -start_d > 2.0, "the takeoff climbed to MIS_TAKEOFF_ALT"
 
     with Streamer(mp, "velocity 0 0 0"):
-        time.sleep(1.0)                            # the stream must exist before OFFBOARD
+        wait_sim(mp, start_ms + 1000)              # the stream must exist before OFFBOARD
         mp.send("long MAV_CMD_DO_SET_MODE 1 6 0")  # what `mode OFFBOARD` should send
         mp.expect("DO_SET_MODE: ACCEPTED", 5)
         mp.expect("Mode OFFBOARD", 5)
     with Streamer(mp, "velocity 1 0 0"):           # BODY_NED forward; the vehicle faces north
-        time.sleep(6.0 / SPEED + 1.0)
-        n, e, d = position(mp)
+        offboard_ms = position(mp)[0]
+        _, n, e, d = wait_sim(mp, offboard_ms + 6000)   # 6 s of simulated time at 1 m/s
     assert n - start_n > 2.0, f"moved north {n - start_n:.2f} m in OFFBOARD (from {start_n:.2f} to {n:.2f})"
     assert abs(e - start_e) < 1.0
     assert abs(d - start_d) < 1.0
