@@ -36,7 +36,8 @@ def run_paper_command(args: argparse.Namespace) -> int:
     if not args.duration > 0:
         print(f"mavquad paper: --duration must be positive, got {args.duration}", file=sys.stderr)
         return 2
-    rows = run_paper(model, scenario=PaperScenario(duration_s=args.duration))
+    scenario = PaperScenario(duration_s=args.duration)
+    rows = run_paper(model, scenario=scenario)
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "paper.csv"
     with csv_path.open("w", newline="") as f:
@@ -47,7 +48,7 @@ def run_paper_command(args: argparse.Namespace) -> int:
     print(f"model: {model.value}; {len(rows)} rows over {rows[-1][0]:.1f} s")
     print(f"max |roll| after 3 s: {max(abs(r[1]) for r in late):.2e} rad; "
           f"max |pitch| after 3 s: {max(abs(r[2]) for r in late):.2e} rad; "
-          f"max |z - z_d|: {max(abs(r[6] - 1.0) for r in rows) * 1000:.2f} mm")
+          f"max |z - z_d|: {max(abs(r[6] - scenario.z_ref_m) for r in rows) * 1000:.2f} mm")
     print(f"wrote {csv_path}")
     try:
         from vehicle.paper_plot import plot_paper
@@ -55,7 +56,7 @@ def run_paper_command(args: argparse.Namespace) -> int:
         print("no PNG: matplotlib is not installed; install the plot extra: pip install -e '.[plot]'")
         return 0
     png_path = args.out / "paper.png"
-    plot_paper(rows, png_path, title=f"mavquad: paper scenario ({model.value} model)")
+    plot_paper(rows, png_path, title=f"mavquad: paper scenario ({model.value} model)", z_ref_m=scenario.z_ref_m)
     print(f"wrote {png_path}")
     return 0
 

@@ -23,8 +23,9 @@ Fixtures
 
     RunningVehicle fields: instance, sysid, speed, gcs_port (18570+N),
     api_port (14580+N), api_destination (14540+N), process (Popen), banner
-    (lines printed before ready), plus ``api_udpout`` / ``gcs_udpout``
-    pymavlink connection strings, ``stop() -> (returncode, remaining stdout)``.
+    (lines printed up to ready), lines (everything so far: a thread drains the
+    output for the vehicle's whole life), plus ``api_udpout`` / ``gcs_udpout``
+    pymavlink connection strings, ``stop() -> (returncode, output after ready)``.
 
 ``make_snapshot``
     ``make_snapshot(**overrides) -> Snapshot`` with plausible values (on the
@@ -34,10 +35,10 @@ Fixtures
 from __future__ import annotations
 
 import os
-import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,7 +59,10 @@ class RunningVehicle:
     sysid: int
     speed: float | None
     process: subprocess.Popen
-    banner: list[str] = field(default_factory=list)
+    banner: list[str] = field(default_factory=list)     # lines up to and including the ready line
+    lines: list[str] = field(default_factory=list)      # every line so far
+    ready: threading.Event = field(default_factory=threading.Event)
+    reader: threading.Thread | None = None
 
     @property
     def gcs_port(self) -> int:
@@ -80,8 +84,22 @@ class RunningVehicle:
     def gcs_udpout(self) -> str:
         return f"udpout:127.0.0.1:{self.gcs_port}"
 
+    def _read(self) -> None:
+        """Drain the vehicle's output for its whole life: a pipe nobody reads would
+        fill and stall the vehicle's loop. Ends at EOF, when the vehicle exits."""
+        assert self.process.stdout is not None
+        for raw in self.process.stdout:
+            line = raw.rstrip("\n")
+            self.lines.append(line)
+            if not self.ready.is_set():
+                self.banner.append(line)
+                if line.startswith(READY_PREFIX):
+                    self.ready.set()
+        self.ready.set()
+
     def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> tuple[int, str]:
-        """SIGTERM the vehicle (a clean stop), SIGKILL its group if it hangs; return (code, rest of stdout)."""
+        """SIGTERM the vehicle (a clean stop), SIGKILL its group if it hangs;
+        return (exit code, what it printed after the ready line)."""
         proc = self.process
         if proc.poll() is None:
             try:
@@ -89,14 +107,16 @@ class RunningVehicle:
             except ProcessLookupError:
                 pass
         try:
-            out, _ = proc.communicate(timeout=timeout_s)
+            proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             try:
                 os.killpg(proc.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-            out, _ = proc.communicate(timeout=timeout_s)
-        return proc.returncode, (out or b"").decode("utf-8", errors="replace")
+            proc.wait(timeout=timeout_s)
+        if self.reader is not None:
+            self.reader.join(timeout_s)
+        return proc.returncode, "\n".join(self.lines[len(self.banner):])
 
 
 def start_vehicle(instance: int, *, speed: float | str | None = 10, sysid: int | None = None,
@@ -109,32 +129,17 @@ def start_vehicle(instance: int, *, speed: float | str | None = 10, sysid: int |
     if not zenoh:
         cmd.append("--no-zenoh")
     cmd += list(extra or [])
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True, bufsize=0)
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            errors="replace", start_new_session=True)
     vehicle = RunningVehicle(instance, sysid if sysid is not None else 1 + instance,
                              None if speed is None else float(speed), proc)
-    # Read the raw pipe (select + os.read): a buffered readline could hold the
-    # ready line in Python's buffer while select waits on an empty pipe.
-    assert proc.stdout is not None
-    fd = proc.stdout.fileno()
-    pending = b""
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
-        if not ready:
-            break
-        chunk = os.read(fd, 65536)
-        if not chunk:   # exited
-            break
-        pending += chunk
-        *lines, pending = pending.split(b"\n")
-        for raw in lines:
-            line = raw.decode("utf-8", errors="replace")
-            vehicle.banner.append(line)
-            if line.startswith(READY_PREFIX):
-                return vehicle
-    code, rest = vehicle.stop()
-    raise RuntimeError(f"mavquad run did not become ready (exit {code}):\n" + "\n".join(vehicle.banner) + "\n" + rest)
+    vehicle.reader = threading.Thread(target=vehicle._read, daemon=True)
+    vehicle.reader.start()
+    if vehicle.ready.wait(START_TIMEOUT_S) and proc.poll() is None and vehicle.banner[-1:] \
+            and vehicle.banner[-1].startswith(READY_PREFIX):
+        return vehicle
+    code, _ = vehicle.stop()
+    raise RuntimeError(f"mavquad run did not become ready (exit {code}):\n" + "\n".join(vehicle.lines))
 
 
 @pytest.fixture

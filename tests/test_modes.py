@@ -65,9 +65,15 @@ def test_takeoff_below_the_minimum_is_raised_to_mis_takeoff_alt_as_px4_does():
     assert v.submit(Takeoff(altitude_m=1e6)).result is Result.DENIED
 
 
-def test_takeoff_denied_while_disarmed():
-    r = Vehicle().submit(Takeoff())
-    assert r.result is Result.DENIED and "disarmed" in r.reason
+def test_takeoff_while_disarmed_switches_mode_and_climbs_once_armed_as_px4_does():
+    v = Vehicle()
+    assert v.submit(Takeoff(altitude_m=3.0)).accepted
+    v.run_for(2.0)
+    s = v.snapshot()
+    assert s.mode is FlightMode.TAKEOFF and not s.armed and s.altitude_m == 0.0
+    assert v.submit(Arm()).accepted
+    v.run_for(8.0)
+    assert v.snapshot().altitude_m == pytest.approx(3.0, abs=0.1)
 
 
 def test_offboard_refused_before_any_setpoint_and_accepted_after_a_short_stream():
@@ -172,7 +178,7 @@ def test_land_from_4m_ends_on_the_ground_and_disarmed_within_15s():
 def test_disarm_in_flight_is_denied_unless_forced():
     v = airborne()
     r = v.submit(Disarm())
-    assert r.result is Result.DENIED and "not landed" in r.reason
+    assert r.result is Result.TEMPORARILY_REJECTED and "not landed" in r.reason   # PX4 Commander's answer
     assert v.snapshot().armed
     assert v.submit(Disarm(force=True)).accepted
     v.run_for(3.0)
@@ -184,7 +190,7 @@ def test_arming_denied_in_land_and_rtl():
     v = Vehicle()
     assert v.submit(SetMode(FlightMode.LAND)).accepted
     r = v.submit(Arm())
-    assert r.result is Result.DENIED
+    assert r.result is Result.TEMPORARILY_REJECTED
     assert v.snapshot().counters.commands_rejected == 1
     assert v.submit(Arm(force=True)).accepted
 
@@ -213,6 +219,37 @@ def test_rtl_climbs_returns_and_lands_at_home():
     s = v.snapshot()
     assert top == pytest.approx(8.0, abs=0.3)
     assert not s.armed and math.hypot(*s.position_ned_m[:2]) < 0.5
+
+
+def test_rtl_from_above_the_return_altitude_keeps_its_altitude():
+    """PX4 returns at RTL_RETURN_ALT or higher: a vehicle above it does not descend first."""
+    v = airborne(4.0, params=ParameterStore({"RTL_RETURN_ALT": 8.0}))
+    sp = Setpoint(position_m=(15.0, 0.0, -14.0))
+    stream(v, sp, 0.5)
+    assert v.submit(SetMode(FlightMode.OFFBOARD)).accepted
+    stream(v, sp, 14.0)
+    assert v.snapshot().altitude_m == pytest.approx(14.0, abs=0.2)
+    assert v.submit(ReturnToLaunch()).accepted
+    lowest_on_the_way = 100.0
+    for _ in range(400):
+        v.run_for(0.1)
+        s = v.snapshot()
+        if math.hypot(*s.position_ned_m[:2]) > 0.5:
+            lowest_on_the_way = min(lowest_on_the_way, s.altitude_m)
+        if not s.armed:
+            break
+    assert lowest_on_the_way > 13.5
+    assert not v.snapshot().armed
+
+
+def test_motors_feel_the_battery_voltage():
+    v = airborne(4.0)
+    full = v.plant.supply_voltage_v
+    v._consumed_mah = 0.9 * v.airframe.capacity_mah    # a nearly empty pack (test hook into the model)
+    v.run_for(0.1)
+    assert v.plant.supply_voltage_v < full
+    assert max(v.plant.voltages) <= v.plant.supply_voltage_v
+    assert v.snapshot().battery.remaining == pytest.approx(0.1, abs=0.01)
 
 
 def test_offboard_on_the_ground_takes_off_on_a_climb_setpoint():

@@ -35,13 +35,11 @@ class FlightMode(enum.Enum):
     def from_px4(cls, main_mode: int, sub_mode: int = 0) -> FlightMode | None:
         """The mode for PX4's (main, sub) numbers, or None if we do not fly it.
 
-        PX4 accepts AUTO with sub mode 0 as "keep the current auto mode"; we read
-        it as HOLD. POSCTL sub modes (orbit, slow) are read as POSCTL.
+        POSCTL sub modes (orbit, slow) are read as POSCTL. AUTO with sub mode 0
+        is AUTO.MISSION in PX4's Commander; with no missions here it is None.
         """
         if main_mode == 3:
             return cls.POSCTL
-        if main_mode == 4 and sub_mode == 0:
-            return cls.HOLD
         for mode in cls:
             if mode.value == (main_mode, sub_mode):
                 return mode

@@ -1,8 +1,10 @@
 """Flight modes with PX4 semantics: arming, takeoff, hold, offboard, land, RTL.
 
 A state machine over simulated time. ``submit(command, now, est)`` decides a
-command at once (PX4's answers: what PX4 refuses is refused here with the
-same kind of result); ``update(now, est, dt)`` runs once per control step and
+command at once with PX4's answers: a command refused because of the
+vehicle's state (arming in LAND, disarming in the air, OFFBOARD without a
+stream) is TEMPORARILY_REJECTED, as PX4's Commander answers; a command with
+an unusable value is DENIED; ``update(now, est, dt)`` runs once per control step and
 returns the controller's :class:`Reference`, or ``None`` when the rotors
 should idle (armed on the ground) or stop (disarmed). It never touches the
 plant; the simulator feeds it the estimate and applies what it returns.
@@ -82,6 +84,7 @@ class FlightModes:
         self._z_ref = 0.0
         self._takeoff_alt_m = 0.0
         self._rtl_phase = "climb"
+        self._rtl_z = 0.0
         self._initialized = False
 
     # ---------------------------------------------------------------- commands
@@ -100,18 +103,18 @@ class FlightModes:
             if self.armed:
                 return CommandResult(Result.ACCEPTED, "already armed")
             if not command.force and self.mode in (FlightMode.LAND, FlightMode.RTL):
-                return CommandResult(Result.DENIED, f"Arming denied: not possible in {self.mode.name}")
+                return CommandResult(Result.TEMPORARILY_REJECTED, f"Arming denied: not possible in {self.mode.name}")
             if not command.force and self.mode is FlightMode.OFFBOARD and not self._stream_ok(now, pv):
-                return CommandResult(Result.DENIED, "Arming denied: no offboard setpoint stream")
+                return CommandResult(Result.TEMPORARILY_REJECTED, "Arming denied: no offboard setpoint stream")
             if not command.force and not self.landed:
-                return CommandResult(Result.DENIED, "Arming denied: not landed")
+                return CommandResult(Result.TEMPORARILY_REJECTED, "Arming denied: not landed")
             self._arm(now, est)
             return CommandResult(Result.ACCEPTED)
         if isinstance(command, Disarm):
             if not self.armed:
                 return CommandResult(Result.ACCEPTED, "already disarmed")
             if not self.landed and not command.force:
-                return CommandResult(Result.DENIED, "Disarming denied: not landed")
+                return CommandResult(Result.TEMPORARILY_REJECTED, "Disarming denied: not landed")
             self._disarm(now, "Disarmed by command" + (" (forced in flight)" if not self.landed else ""))
             return CommandResult(Result.ACCEPTED)
         if isinstance(command, Takeoff):
@@ -120,12 +123,10 @@ class FlightModes:
             if not math.isfinite(alt) or alt > pv["MQ_ALT_MAX"]:
                 return CommandResult(Result.DENIED, f"Takeoff denied: altitude {alt:g} m above MQ_ALT_MAX {pv['MQ_ALT_MAX']:g}"
                                      if math.isfinite(alt) else "Takeoff denied: altitude is not finite")
-            if not self.armed:
-                return CommandResult(Result.DENIED, "Takeoff denied: vehicle is disarmed")
             if alt < alt_min:
                 # PX4 (navigator/takeoff.cpp): a target below home + MIS_TAKEOFF_ALT is raised to it
                 if alt < alt_min - 0.1:
-                    self._event(now, Severity.WARNING, f"Using minimum takeoff altitude: {alt_min:.2f} m")
+                    self.notify(now, Severity.WARNING, f"Using minimum takeoff altitude: {alt_min:.2f} m")
                 alt = alt_min
             self._takeoff_alt_m = alt
             self._enter(FlightMode.TAKEOFF, now, est)
@@ -142,8 +143,6 @@ class FlightModes:
                 return CommandResult(Result.TEMPORARILY_REJECTED,
                                      "Offboard denied: stream setpoints (> 2 Hz) before switching")
             if mode is FlightMode.TAKEOFF:
-                if not self.armed:
-                    return CommandResult(Result.DENIED, "Takeoff denied: vehicle is disarmed")
                 self._takeoff_alt_m = pv["MIS_TAKEOFF_ALT"]
             if mode is not self.mode:
                 self._enter(mode, now, est)
@@ -217,10 +216,9 @@ class FlightModes:
 
     # ---------------------------------------------------------------- transitions
 
-    def _event(self, now: float, severity: Severity, text: str) -> None:
+    def notify(self, now: float, severity: Severity, text: str) -> None:
+        """Queue an operator message (STATUSTEXT material)."""
         self.events.append(Event(now, severity, text))
-
-    notify = _event
 
     @property
     def active_setpoint(self) -> Setpoint | None:
@@ -233,11 +231,11 @@ class FlightModes:
         self._took_off_since_arming = False
         self._capture_hold(est)
         self._z_ref = est.z
-        self._event(now, Severity.INFO, "Armed")
+        self.notify(now, Severity.INFO, "Armed")
 
     def _disarm(self, now: float, why: str) -> None:
         self.armed = False
-        self._event(now, Severity.INFO, why)
+        self.notify(now, Severity.INFO, why)
 
     def _capture_hold(self, est: Estimate) -> None:
         self._hold_n, self._hold_e, self._hold_z = est.x, est.y, est.z
@@ -251,10 +249,14 @@ class FlightModes:
             if self.landed:
                 self._z_ref = est.z
         if mode is FlightMode.RTL:
+            # PX4: return at RTL_RETURN_ALT, or higher if already higher
             self._rtl_phase = "climb"
+            self._rtl_z = min(-self.params.values()["RTL_RETURN_ALT"], est.z)
             self._yaw_ref = est.yaw
+            if self.landed:
+                self._z_ref = est.z
         if previous is not mode:
-            self._event(now, Severity.INFO, f"Mode {mode.name}")
+            self.notify(now, Severity.INFO, f"Mode {mode.name}")
 
     # ---------------------------------------------------------------- per control step
 
@@ -267,7 +269,7 @@ class FlightModes:
         self._detect_landing(now, est, pv)
         if self.mode is FlightMode.OFFBOARD and now - self._setpoint_time_s > pv["COM_OF_LOSS_T"]:
             self._enter(FlightMode.HOLD, now, est)
-            self._event(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
+            self.notify(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
         if not self.armed:
             self.landed_state = LandedState.ON_GROUND if self.landed else LandedState.IN_AIR
             return None
@@ -283,7 +285,7 @@ class FlightModes:
                 self._landed_since_s = None
                 if self.armed:
                     self._took_off_since_arming = True
-                    self._event(now, Severity.INFO, "Takeoff detected")
+                    self.notify(now, Severity.INFO, "Takeoff detected")
             elif self.armed:
                 delay = pv["COM_DISARM_LAND"] if self._took_off_since_arming else pv["COM_DISARM_PRFLT"]
                 landed_at = now if self._landed_since_s is None else self._landed_since_s
@@ -297,7 +299,7 @@ class FlightModes:
             if now - self._landed_since_s >= _LANDED_TIME_S:
                 self.landed = True
                 self._landed_since_s = now
-                self._event(now, Severity.INFO, "Landing detected")
+                self.notify(now, Severity.INFO, "Landing detected")
                 self._capture_hold(est)
         else:
             self._landed_since_s = None
@@ -360,12 +362,12 @@ class FlightModes:
 
     def _rtl(self, now: float, est: Estimate, dt: float, pv: ParamValues) -> Reference:
         up, dn, kz, cruise = pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"], pv["MQ_Z_P"], pv["MPC_XY_CRUISE"]
-        return_z = min(-pv["RTL_RETURN_ALT"], self._hold_z)
+        return_z = self._rtl_z
         if self._rtl_phase == "climb":
             vz = self._ramp_z(return_z, up, dn, dt, kz)
             if est.z <= return_z + 0.2:
                 self._rtl_phase = "return"
-                self._event(now, Severity.INFO, "RTL: returning home")
+                self.notify(now, Severity.INFO, "RTL: returning home")
             return Reference(z_ref=self._z_ref, vz_ref=vz, pos_n=self._hold_n, pos_e=self._hold_e,
                              yaw_ref=self._yaw_ref, speed_max=cruise)
         if self._rtl_phase == "return":
@@ -373,7 +375,7 @@ class FlightModes:
             if math.hypot(est.x, est.y) < 0.3 and math.hypot(est.vx, est.vy) < 0.3:
                 self._rtl_phase = "land"
                 self._hold_n, self._hold_e = 0.0, 0.0
-                self._event(now, Severity.INFO, "RTL: landing at home")
+                self.notify(now, Severity.INFO, "RTL: landing at home")
             return Reference(z_ref=self._z_ref, vz_ref=vz, pos_n=0.0, pos_e=0.0,
                              yaw_ref=self._yaw_ref, speed_max=cruise)
         return self._descend(dt, pv["MPC_LAND_SPEED"], cruise)
@@ -392,6 +394,7 @@ class FlightModes:
         # vertical
         if pz is not None:
             vz_ref = self._ramp_z(pz, up, dn, dt, kz) + (vz or 0.0)
+            self._hold_z = pz
         elif vz is not None:
             self._z_ref = min(max(self._z_ref + vz * dt, est.z - _Z_REF_LEAD_MAX_M), est.z + _Z_REF_LEAD_MAX_M)
             self._z_ref = min(self._z_ref, _Z_REF_BELOW_GROUND_M)

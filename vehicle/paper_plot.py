@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from vehicle.paper import CSV_COLUMNS  # noqa: E402
 
 
-def plot_paper(rows: list[tuple[float, ...]], path: Path, title: str = "") -> None:
+def plot_paper(rows: list[tuple[float, ...]], path: Path, title: str = "", z_ref_m: float = 1.0) -> None:
     col = {name: [r[i] for r in rows] for i, name in enumerate(CSV_COLUMNS)}
     t = col["t"]
     fig, axes = plt.subplots(3, 1, figsize=(8, 10), sharex=True)
@@ -32,7 +32,7 @@ def plot_paper(rows: list[tuple[float, ...]], path: Path, title: str = "") -> No
     ax.grid(True)
     ax = axes[2]
     ax.plot(t, col["z"], label="z (NED, down)")
-    ax.axhline(1.0, color="k", linestyle="--", linewidth=0.8, label="z_d")
+    ax.axhline(z_ref_m, color="k", linestyle="--", linewidth=0.8, label="z_d")
     ax.set_ylabel("z (m)")
     ax.set_xlabel("t (s)")
     ax.set_title("Altitude (paper Fig. 5)")

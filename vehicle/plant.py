@@ -46,6 +46,7 @@ class FullPlant:
         self.voltages: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self._motor = af.motor_coefficients
         self.motor_health = [1.0, 1.0, 1.0, 1.0]    # 0 = failed motor (no voltage reaches it)
+        self.supply_voltage_v = af.voltage_max_v     # what the ESC can apply (the battery's voltage)
         self._inputs_key: tuple | None = None
         self._inputs = PlantInputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -75,7 +76,7 @@ class FullPlant:
             return
         h = self.motor_health
         self.voltages = tuple(  # type: ignore[assignment]
-            esc_voltage(w, self._motor, af.gear_ratio, af.voltage_max_v) * h[i] for i, w in enumerate(speeds_radps)
+            esc_voltage(w, self._motor, af.gear_ratio, self.supply_voltage_v) * h[i] for i, w in enumerate(speeds_radps)
         )
 
     def step(self, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:

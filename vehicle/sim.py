@@ -14,12 +14,11 @@ import random
 
 from vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from vehicle.control import Controller, ControlOutput, Gains
-from vehicle.dynamics import euler_from_quaternion, quaternion_from_euler
+from vehicle.dynamics import PlantState, euler_from_quaternion, quaternion_from_euler
 from vehicle.interface import Battery, Command, CommandResult, Counters, Event, FlightMode, Severity, Snapshot
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
 from vehicle.plant import FullPlant
-from vehicle.dynamics import PlantState  # noqa: E402
 
 
 class Wind:
@@ -140,6 +139,8 @@ class Vehicle:
             self._output = self.controller.step(est, ref, self._gains)
             self.plant.set_rotor_speed_commands(self._output.rotor_speed_cmd_radps)
         self._update_battery()
+        # the ESC cannot give the motors more than the battery has (sag under load, discharge)
+        self.plant.supply_voltage_v = min(self.airframe.voltage_max_v, self._battery_voltage())
 
     def _update_battery(self) -> None:
         """Battery current from the motors' electrical power (Eq. 13 with L = 0)."""
