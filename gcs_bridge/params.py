@@ -175,7 +175,3 @@ class ParamService:
                 next_s = due_s + self._period_s
                 state[0], state[1] = end, next_s if next_s > now_s else now_s + self._period_s
         return out
-
-    @property
-    def lists_in_progress(self) -> int:
-        return len(self._lists)
