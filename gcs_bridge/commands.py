@@ -205,8 +205,7 @@ class CommandService:
         altitude = args.p(7)
         if math.isnan(altitude):
             return self._submit(Takeoff(None), "Takeoff")
-        if not math.isfinite(altitude):
-            return self._say(Severity.WARNING, "Takeoff rejected: altitude is not finite"), CommandResult(Result.DENIED)
+        # +-Inf goes on to the vehicle, which denies a non-finite altitude with its reason
         if args.frame is None or args.frame in _GLOBAL_AMSL_FRAMES:
             above_home = altitude - self._ctx.home_alt_m
         elif args.frame in _GLOBAL_RELATIVE_FRAMES:

@@ -20,16 +20,17 @@ What is read from a setpoint message:
   latitude/longitude are projected to local NED around home (flat earth).
   Terrain frames are rejected (no terrain model).
 
-Rejected (counted; a rate-limited STATUSTEXT says why; the vehicle keeps its
-last good setpoint because nothing is submitted): NaN or infinite values in
-used fields, an all-ignored mask, unsupported frames. Messages for another
-system are ignored and counted. Range limits are the vehicle's: its refusal
-(DENIED with a reason) is forwarded through the same rate limiter.
+Rejected here (counted; a rate-limited STATUSTEXT says why; nothing is
+submitted, so the vehicle keeps its last good setpoint): an all-ignored mask,
+unsupported frames. Messages for another system are ignored and counted.
+Values are the vehicle's rules, the same for MAVLink and zenoh: NaN/Inf in a
+used field and out-of-limit values are refused by the vehicle (DENIED with a
+reason, counted in its setpoints_rejected), and that refusal is forwarded
+through the same rate limiter.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Hashable
 from dataclasses import dataclass
 
@@ -68,7 +69,7 @@ class SetpointRejected(ValueError):
 @dataclass(slots=True)
 class OffboardCounters:
     accepted: int = 0
-    rejected: int = 0        # by us (mask, frame, NaN) or by the vehicle (limits, state)
+    rejected: int = 0        # by us (mask, frame) or by the vehicle (NaN/Inf, limits)
     wrong_target: int = 0
 
 
@@ -76,29 +77,18 @@ def _used(mask: int, bit: int) -> bool:
     return not mask & bit
 
 
-def _pick(mask: int, values: tuple[float, float, float], bits: tuple[int, int, int], what: str):
-    out = []
-    for value, bit, axis in zip(values, bits, "xyz"):
-        if not _used(mask, bit):
-            out.append(None)
-            continue
-        if not math.isfinite(value):
-            raise SetpointRejected(f"{what} {axis} is {value}")
-        out.append(float(value))
-    return tuple(out)
+# Used fields pass through as they are: NaN/Inf and limits are the vehicle's
+# rules (vehicle.modes), one code path for MAVLink and zenoh, counted there.
+
+
+def _pick(mask: int, values: tuple[float, float, float], bits: tuple[int, int, int]):
+    return tuple(float(value) if _used(mask, bit) else None for value, bit in zip(values, bits))
 
 
 def _yaw_fields(msg) -> tuple[float | None, float | None]:
     mask = msg.type_mask
-    yaw = yaw_rate = None
-    if _used(mask, IGNORE_YAW):
-        if not math.isfinite(msg.yaw):
-            raise SetpointRejected(f"yaw is {msg.yaw}")
-        yaw = float(msg.yaw)
-    if _used(mask, IGNORE_YAW_RATE):
-        if not math.isfinite(msg.yaw_rate):
-            raise SetpointRejected(f"yaw rate is {msg.yaw_rate}")
-        yaw_rate = float(msg.yaw_rate)
+    yaw = float(msg.yaw) if _used(mask, IGNORE_YAW) else None
+    yaw_rate = float(msg.yaw_rate) if _used(mask, IGNORE_YAW_RATE) else None
     return yaw, yaw_rate
 
 
@@ -117,8 +107,8 @@ def setpoint_from_local_ned(msg, current_position_ned_m: tuple[float, float, flo
         raise SetpointRejected(f"frame {frame} not supported (use 1 LOCAL_NED or 8 BODY_NED)")
     mask = msg.type_mask
     _check_mask(mask)
-    position = _pick(mask, (msg.x, msg.y, msg.z), (IGNORE_X, IGNORE_Y, IGNORE_Z), "position")
-    velocity = _pick(mask, (msg.vx, msg.vy, msg.vz), (IGNORE_VX, IGNORE_VY, IGNORE_VZ), "velocity")
+    position = _pick(mask, (msg.x, msg.y, msg.z), (IGNORE_X, IGNORE_Y, IGNORE_Z))
+    velocity = _pick(mask, (msg.vx, msg.vy, msg.vz), (IGNORE_VX, IGNORE_VY, IGNORE_VZ))
     yaw, yaw_rate = _yaw_fields(msg)
     if frame == mavlink2.MAV_FRAME_LOCAL_OFFSET_NED:
         if current_position_ned_m is None:
@@ -143,7 +133,7 @@ def setpoint_from_global_int(msg, ctx: TelemetryContext) -> Setpoint:
         raise SetpointRejected(f"frame {frame} not supported (use 5 GLOBAL_INT or 6 GLOBAL_RELATIVE_ALT_INT)")
     mask = msg.type_mask
     _check_mask(mask)
-    lat, lon, alt = _pick(mask, (msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt), (IGNORE_X, IGNORE_Y, IGNORE_Z), "position")
+    lat, lon, alt = _pick(mask, (msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt), (IGNORE_X, IGNORE_Y, IGNORE_Z))
     if (lat is None) != (lon is None):
         raise SetpointRejected("latitude and longitude must be used together")
     north = east = None
@@ -152,7 +142,7 @@ def setpoint_from_global_int(msg, ctx: TelemetryContext) -> Setpoint:
             raise SetpointRejected(f"({lat}, {lon}) is not a latitude/longitude")
         north, east = ned_from_lat_lon(ctx, lat, lon)
     down = None if alt is None else -(alt - alt_offset)
-    velocity = _pick(mask, (msg.vx, msg.vy, msg.vz), (IGNORE_VX, IGNORE_VY, IGNORE_VZ), "velocity")
+    velocity = _pick(mask, (msg.vx, msg.vy, msg.vz), (IGNORE_VX, IGNORE_VY, IGNORE_VZ))
     yaw, yaw_rate = _yaw_fields(msg)
     return Setpoint(SetpointFrame.LOCAL_NED, (north, east, down), velocity, yaw, yaw_rate)
 

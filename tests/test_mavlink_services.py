@@ -326,17 +326,36 @@ def test_acceleration_fields_are_ignored(node, vehicle):
     [
         (dict(mask=0b1111_1111_1111), "type_mask"),                                   # everything ignored
         (dict(mask=IGNORE_POS | IGNORE_VEL | IGNORE_YAW | IGNORE_YAW_RATE), "type_mask"),  # acceleration only
-        (dict(mask=VEL_ONLY, vel=(NAN, 0.0, 0.0)), "velocity x is nan"),
-        (dict(mask=POS_ONLY, pos=(0.0, math.inf, 0.0)), "position y is inf"),
         (dict(mask=VEL_ONLY, frame=mavlink2.MAV_FRAME_LOCAL_ENU), "frame 4"),
         (dict(mask=VEL_ONLY, frame=mavlink2.MAV_FRAME_BODY_FRD), "frame 12"),
-        (dict(mask=VEL_ONLY, yaw=NAN), "yaw is nan"),
     ],
 )
 def test_bad_setpoints_are_rejected_with_a_reason(node, vehicle, msg_kwargs, why):
     out = node.handle(local_ned(**msg_kwargs), 1.0, API)
     assert vehicle.submitted == []
     assert node.offboard.counters.rejected == 1
+    (text,) = texts(out)
+    assert why in text
+
+
+@pytest.mark.parametrize(
+    "msg_kwargs, why",
+    [
+        (dict(mask=VEL_ONLY, vel=(NAN, 0.0, 0.0)), "vx is not a finite number (nan)"),
+        (dict(mask=POS_ONLY, pos=(0.0, math.inf, -2.0)), "y is not a finite number (inf)"),
+        (dict(mask=VEL_ONLY, yaw=NAN), "yaw is not a finite number (nan)"),
+    ],
+)
+def test_nan_and_inf_are_refused_by_the_vehicle_counted_and_reported(msg_kwargs, why):
+    """One rule for every bridge: the vehicle refuses non-finite values and counts them."""
+    from vehicle.sim import Vehicle
+
+    real = Vehicle()
+    node = MavlinkNode(real, CTX, {"gcs": GCS_RATES_HZ, "api": ONBOARD_RATES_HZ})
+    out = node.handle(local_ned(**msg_kwargs), 1.0, API)
+    assert node.offboard.counters.rejected == 1 and node.offboard.counters.accepted == 0
+    assert real.snapshot().counters.setpoints_rejected == 1
+    assert real.modes.active_setpoint is None
     (text,) = texts(out)
     assert why in text
 
@@ -358,8 +377,9 @@ def test_setpoints_for_another_system_are_ignored(node, vehicle):
 
 
 def test_a_flood_of_bad_setpoints_gives_one_text_per_second_with_a_count(node, vehicle, make_snapshot):
+    vehicle.answer = CommandResult(Result.DENIED, "setpoint rejected: vx is not a finite number (nan)")
     sent = []
-    for i in range(1000):                       # 1000 bad setpoints within 0.5 s
+    for i in range(1000):                       # 1000 bad setpoints within 0.5 s, each refused by the vehicle
         sent += texts(node.handle(local_ned(VEL_ONLY, vel=(NAN, 0, 0)), 1.0 + i * 0.0005, API))
     assert len(sent) == 1
     assert node.offboard.counters.rejected == 1000
