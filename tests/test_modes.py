@@ -123,6 +123,8 @@ def test_rejected_setpoints_keep_the_last_good_one():
         Setpoint(position_m=(5000.0, 0.0, -5.0)),              # > MQ_POS_MAX
         Setpoint(position_m=(0.0, 0.0, 3.0)),                  # below the ground
         Setpoint(),                                            # commands nothing
+        Setpoint(frame=SetpointFrame.BODY_NED, velocity_mps=("fast", 0.0, 0.0)),   # not a number, body frame
+        Setpoint(frame=SetpointFrame.BODY_NED, position_m=(math.nan, 0.0, -1.0)),
     ]
     for sp in bad:
         r = v.submit(SetpointCommand(sp))

@@ -150,16 +150,19 @@ class FlightModes:
         return CommandResult(Result.UNSUPPORTED, f"unsupported command {type(command).__name__}")
 
     def _accept_setpoint(self, sp: Setpoint, now: float, est: Estimate) -> CommandResult:
-        reason = self._check_setpoint(sp, est)
+        reason = self._check_values(sp)
+        ned = None if reason else self._to_ned(sp, est)
+        reason = reason or self._check_limits(sp, ned)
         if reason:
             self.setpoints_rejected += 1
             return CommandResult(Result.DENIED, reason)
-        self._setpoint = self._to_ned(sp, est)
+        self._setpoint = ned
         self._setpoint_time_s = now
         return CommandResult(Result.ACCEPTED)
 
-    def _check_setpoint(self, sp: Setpoint, est: Estimate) -> str:
-        pv = self.params.values()
+    @staticmethod
+    def _check_values(sp: Setpoint) -> str:
+        """Why a setpoint's values are unusable (nothing commanded, not a finite number), or ''."""
         named = [("x", sp.position_m[0]), ("y", sp.position_m[1]), ("z", sp.position_m[2]),
                  ("vx", sp.velocity_mps[0]), ("vy", sp.velocity_mps[1]), ("vz", sp.velocity_mps[2]),
                  ("yaw", sp.yaw_rad), ("yaw_rate", sp.yaw_rate_radps)]
@@ -169,6 +172,11 @@ class FlightModes:
         for n, v in used:
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
                 return f"setpoint rejected: {n} is not a finite number ({v!r})"
+        return ""
+
+    def _check_limits(self, sp: Setpoint, ned: _NedSetpoint) -> str:
+        """Why a setpoint of finite values (as sent, and in NED) is beyond a limit, or ''."""
+        pv = self.params.values()
         vx, vy, vz = (0.0 if v is None else v for v in sp.velocity_mps)
         vmax = pv["MPC_XY_VEL_MAX"]
         if math.hypot(vx, vy) > vmax:
@@ -181,7 +189,7 @@ class FlightModes:
             return (f"setpoint rejected: yaw rate {math.degrees(abs(sp.yaw_rate_radps)):.0f} deg/s"
                     f" > MC_YAWRATE_MAX {pv['MC_YAWRATE_MAX']:g}")
         if any(v is not None for v in sp.position_m):
-            n, e, z = self._to_ned(sp, est).position_m
+            n, e, z = ned.position_m
             if math.hypot(n or 0.0, e or 0.0) > pv["MQ_POS_MAX"]:
                 return f"setpoint rejected: position {math.hypot(n or 0.0, e or 0.0):.0f} m from home > MQ_POS_MAX {pv['MQ_POS_MAX']:g}"
             if z is not None and -z > pv["MQ_ALT_MAX"]:
