@@ -287,6 +287,11 @@ def normalize_quaternion(s, ns=SCALAR) -> list:
     return s
 
 
+def in_ground_contact(z_d_m: float, vz_d_mps: float) -> bool:
+    """At or below the ground (NED z >= 0) and not climbing away: the ground holds it."""
+    return z_d_m >= 0.0 and vz_d_mps >= 0.0
+
+
 def ground_contact(s, ns=SCALAR) -> list:
     """The ground at z = 0 (NED) is rigid and inelastic with friction.
 
@@ -296,11 +301,11 @@ def ground_contact(s, ns=SCALAR) -> list:
     """
     z, vz = s[2], s[5]
     if ns is SCALAR:
-        if z < 0.0 or vz < 0.0:
+        if not in_ground_contact(z, vz):
             return s
         contact = True
     else:
-        contact = (z >= 0.0) & (vz >= 0.0)
+        contact = (z >= 0.0) & (vz >= 0.0)      # in_ground_contact, elementwise
     qw, qx, qy, qz = s[6:10]
     # heading-only quaternion with the same yaw: normalize (qw, 0, 0, qz) of the
     # swing-twist decomposition about world z

@@ -18,6 +18,7 @@ from vehicle.dynamics import (
     body_rates_from_euler_rates,
     euler_from_quaternion,
     ground_contact,
+    in_ground_contact,
     normalize_quaternion,
     plant_derivative,
     quaternion_from_euler,
@@ -94,7 +95,7 @@ class FullPlant:
     def acceleration_ned(self, wind_ned=(0.0, 0.0, 0.0)) -> tuple[float, float, float]:
         v = self.voltages
         d = plant_derivative(self.state, PlantInputs(v[0], v[1], v[2], v[3], *wind_ned), self.params)
-        if self.ground and self.state[2] >= 0.0 and self.state[5] >= 0.0 and d[5] >= 0.0:
+        if self.ground and in_ground_contact(self.state[2], self.state[5]) and d[5] >= 0.0:
             return (0.0, 0.0, 0.0)
         return d[3], d[4], d[5]
 
