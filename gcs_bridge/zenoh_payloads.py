@@ -15,6 +15,8 @@ import json
 import math
 from array import array
 from collections.abc import Callable
+from operator import attrgetter
+from struct import Struct
 from typing import Any
 
 from vehicle.interface import Setpoint, Snapshot
@@ -22,41 +24,58 @@ from vehicle.interface import Setpoint, Snapshot
 Payload = dict[str, Any]
 
 
-class Float32Fields:
-    """Per MAVLink message class, which fields are float32 (scalars and arrays)."""
+class _FieldPlan:
+    """How to turn one MAVLink message class into what a pymavlink receiver decodes.
 
-    def __init__(self) -> None:
-        self._by_type: dict[type, tuple[tuple[str, ...], tuple[str, ...]]] = {}
+    Built once per class: the fields in definition order (as ``to_dict`` lists
+    them), one C-level getter for all of them, and which are float32 scalars,
+    float32 arrays and integer arrays. ``array_lengths`` is in wire order
+    (``ordered_fieldnames``), the types are in definition order. (pymavlink's
+    constructors already hold char[] fields as str.)
+    """
 
-    def split(self, msg: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        cls = type(msg)
-        cached = self._by_type.get(cls)
-        if cached is None:
-            scalars, arrays = [], []
-            for name, ftype, length in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths):
-                if ftype == "float":
-                    (arrays if length else scalars).append(name)
-            cached = self._by_type[cls] = (tuple(scalars), tuple(arrays))
-        return cached
+    __slots__ = ("names", "get", "f32_at", "f32", "f32_arrays_at", "int_arrays_at")
+
+    def __init__(self, cls: type) -> None:
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
+        self.names: tuple[str, ...] = tuple(cls.fieldnames)
+        self.get = attrgetter(*self.names)
+        f32_at, f32_arrays_at, int_arrays_at = [], [], []
+        for i, (name, ftype) in enumerate(zip(cls.fieldnames, cls.fieldtypes)):
+            if ftype == "float":
+                (f32_arrays_at if lengths.get(name) else f32_at).append(i)
+            elif lengths.get(name) and ftype != "char":   # a char[] field is one str
+                int_arrays_at.append(i)
+        self.f32_at = tuple(f32_at)
+        self.f32 = Struct(f"<{len(f32_at)}f")
+        self.f32_arrays_at = tuple(f32_arrays_at)
+        self.int_arrays_at = tuple(int_arrays_at)
+
+    def values(self, msg: Any) -> list[Any]:
+        got = self.get(msg)
+        values = list(got) if len(self.names) > 1 else [got]
+        if self.f32_at:
+            rounded = self.f32.unpack(self.f32.pack(*[values[i] for i in self.f32_at]))
+            for i, v in zip(self.f32_at, rounded):
+                values[i] = v
+        for i in self.f32_arrays_at:
+            values[i] = array("f", values[i]).tolist()
+        for i in self.int_arrays_at:      # JSON has no tuples; pymavlink decodes lists
+            values[i] = list(values[i])
+        return values
 
 
-_FLOAT32 = Float32Fields()
+_PLANS: dict[type, _FieldPlan] = {}
 
 
 def message_payload(msg: Any, time_boot_ms: int) -> Payload:
-    """MAVLink message -> the dict a pymavlink receiver would decode, plus time_boot_ms."""
-    d = msg.to_dict()
-    del d["mavpackettype"]
-    scalars, arrays = _FLOAT32.split(msg)
-    if scalars:
-        rounded = array("f", [d[k] for k in scalars]).tolist()
-        for k, v in zip(scalars, rounded):
-            d[k] = v
-    for k in arrays:
-        d[k] = array("f", d[k]).tolist()
-    for k, v in d.items():
-        if type(v) is tuple:       # integer arrays: JSON has no tuples, pymavlink decodes lists
-            d[k] = list(v)
+    """MAVLink message -> the dict a pymavlink receiver would decode (``to_dict``
+    without ``mavpackettype``, float fields as float32), plus time_boot_ms."""
+    cls = type(msg)
+    plan = _PLANS.get(cls)
+    if plan is None:
+        plan = _PLANS[cls] = _FieldPlan(cls)
+    d = dict(zip(plan.names, plan.values(msg)))
     d.setdefault("time_boot_ms", time_boot_ms)
     return d
 
@@ -137,12 +156,15 @@ def setpoint_payload(sp: Setpoint | None) -> Payload | None:
     }
 
 
+_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)   # built once: json.dumps with options builds one per call
+
+
 def dumps(payload: Payload) -> bytes:
     """Compact JSON; a NaN or Inf (which JSON cannot carry) becomes null."""
     try:
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+        return _JSON.encode(payload).encode()
     except ValueError:
-        return json.dumps(_finite_or_none(payload), separators=(",", ":"), allow_nan=False).encode()
+        return _JSON.encode(_finite_or_none(payload)).encode()
 
 
 def _finite_or_none(value: Any) -> Any:

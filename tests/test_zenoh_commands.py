@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge import telemetry
 from gcs_bridge.zenoh_commands import ParsedCommand, Rejection, parse_command, request_id_of
 from gcs_bridge.zenoh_mirror import STREAMS, zenoh_rates_hz
-from gcs_bridge.zenoh_payloads import dumps, status_payload
+from gcs_bridge.zenoh_payloads import dumps, message_payload, status_payload
 from gcs_bridge.zenoh_session import ZenohOptions, ZenohOptionsError, options_from_args
 from vehicle.interface import (
     Arm,
@@ -144,6 +144,24 @@ def test_payload_numbers_are_what_a_mavlink_receiver_decodes(make_snapshot):
             else:
                 assert payload[field] == value, (key, field)
         assert payload["time_boot_ms"] == 12345
+        assert json.loads(dumps(payload)) == payload
+
+
+def test_every_encoded_message_and_a_text_decode_the_same_as_in_pymavlink(make_snapshot):
+    """message_payload must agree with a receiver for every message we can encode,
+    including arrays (BATTERY_STATUS's cell voltages) and char[] (STATUSTEXT)."""
+    snap = make_snapshot(time_s=3.21, roll_rad=0.3, yaw_rad=-2.0, position_ned_m=(1.5, -2.25, -3.125))
+    ctx = telemetry.TelemetryContext()
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    text = mavlink2.MAVLink_statustext_message(4, b"Takeoff detected", 0, 0)
+    msgs = [encode(snap, ctx) for encode in telemetry.ENCODERS.values()] + [text]
+    for msg in msgs:
+        decoded = mav.decode(bytearray(msg.pack(mav))).to_dict()
+        del decoded["mavpackettype"]
+        payload = message_payload(msg, 3210)
+        assert list(payload)[: len(decoded)] == list(decoded), msg.get_type()   # same fields, same order
+        for field, value in decoded.items():
+            assert payload[field] == value and type(payload[field]) is type(value), (msg.get_type(), field)
         assert json.loads(dumps(payload)) == payload
 
 
