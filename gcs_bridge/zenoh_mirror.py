@@ -28,7 +28,9 @@ loop thread stored: a frozen Snapshot, so reading it needs no lock and never
 touches the vehicle). Everything else -- vehicle.submit, acks, publishing,
 declaring -- happens in the loop thread, inside ``poll`` and ``on_timer``.
 Telemetry uses congestion control DROP: a slow subscriber loses samples, it
-never stalls the loop.
+never stalls the loop. A key that no subscriber matches costs nothing: each
+publisher has a matching listener, and the loop builds a sample only for keys
+someone follows (counted as ``unsubscribed`` otherwise).
 
 Failure is not fatal: if the session cannot start (a busy port), the vehicle
 flies on without zenoh and says so once; a client whose router is not up yet
@@ -133,6 +135,7 @@ class ZenohMirror:
         self._latest: Snapshot | None = None
         self._session: Any = None
         self._publishers: dict[str, Any] = {}
+        self._matching: dict[str, bool] = {}   # per key: does any subscriber match (set by zenoh threads)
         self._ack_publisher: Any = None
         self._entities: list[Any] = []      # subscribers, queryables, listeners, token: undeclared at close
         self._routers: set[str] = set()
@@ -142,6 +145,7 @@ class ZenohMirror:
         self._opener: threading.Thread | None = None
         self.counters: dict[str, int] = {
             "published": 0,
+            "unsubscribed": 0,
             "publish_errors": 0,
             "commands": 0,
             "commands_accepted": 0,
@@ -215,7 +219,11 @@ class ZenohMirror:
         due = self._scheduler.due(snap.time_s)
         if not due or not self._publishers:
             return
+        matching = self._matching
         for key in due:
+            if not matching.get(key):
+                self.counters["unsubscribed"] += 1
+                continue
             stream = STREAMS[key]
             try:
                 msg = telemetry.ENCODERS[stream.message](snap, self.ctx)
@@ -228,6 +236,8 @@ class ZenohMirror:
                     self._log(f"zenoh: publishing {key} failed ({_first_line(exc)}); counting further failures")
 
     def poll(self, vehicle: Any, timeout_s: float) -> None:
+        if timeout_s <= 0 and self._queue.empty():   # the usual case, several times per wake-up: no exception
+            return
         try:
             item = self._queue.get(timeout=timeout_s) if timeout_s > 0 else self._queue.get_nowait()
         except queue.Empty:
@@ -322,9 +332,10 @@ class ZenohMirror:
         enc = zenoh.Encoding.APPLICATION_JSON
         drop = zenoh.CongestionControl.DROP
         for key in STREAMS:
-            self._publishers[key] = session.declare_publisher(
-                f"{self.base}/{key}", encoding=enc, congestion_control=drop
-            )
+            pub = session.declare_publisher(f"{self.base}/{key}", encoding=enc, congestion_control=drop)
+            self._entities.append(pub.declare_matching_listener(self._matching_callback(key)))
+            self._matching[key] = pub.matching_status.matching   # read after declaring: no change is missed
+            self._publishers[key] = pub
         self._ack_publisher = session.declare_publisher(f"{self.base}/cmd/ack", encoding=enc, congestion_control=drop)
         cmd_keys = f"{self.base}/cmd/*"
         self._entities.append(session.declare_subscriber(
@@ -398,6 +409,11 @@ class ZenohMirror:
             self.counters["status_queries"] += 1
             query.reply(f"{self.base}/status", dumps(status_payload(snap, self.sysid, self.counters)),
                         encoding=_json_encoding())
+
+    def _matching_callback(self, key: str) -> Callable[[Any], None]:
+        def on_matching(status: Any) -> None:
+            self._matching[key] = status.matching   # one dict store: atomic, read by the loop thread
+        return on_matching
 
     def _on_transport_event(self, event: Any) -> None:
         import zenoh

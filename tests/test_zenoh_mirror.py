@@ -224,7 +224,7 @@ def test_swarm_through_a_router_with_everyone_in_client_mode(zenoh_vehicle, proc
     assert keys == {"mavquad/24/attitude", "mavquad/25/attitude"}
 
 
-def test_liveliness_follows_the_vehicle_and_status_answers_a_get(zenoh_vehicle, processes):
+def test_liveliness_status_and_only_followed_keys_are_built(zenoh_vehicle, processes):
     sub = listen([peer_ep(21)], "mavquad/22/heartbeat", duration_s=12.0)
     processes.append(sub)
     time.sleep(1.0)
@@ -234,7 +234,12 @@ def test_liveliness_follows_the_vehicle_and_status_answers_a_get(zenoh_vehicle, 
     assert status["sysid"] == 22 and status["mode"] == "HOLD" and status["armed"] is False
     assert status["landed_state"] == "ON_GROUND" and status["time_boot_ms"] > 0
     assert set(status) >= {"position_ned_m", "velocity_ned_mps", "attitude", "battery", "setpoint", "counters"}
-    assert status["counters"]["zenoh"]["status_queries"] >= 1
+    zc = status["counters"]["zenoh"]
+    assert zc["status_queries"] >= 1
+    # only heartbeat has a subscriber (which may still be connecting): the 50 Hz
+    # keys are not even built, at most one heartbeat per simulated second is
+    assert zc["unsubscribed"] >= 50
+    assert zc["published"] <= status["time_boot_ms"] / 1000 + 1, status
     time.sleep(1.0)
     code, _ = v.stop()
     assert code == 0
