@@ -219,21 +219,31 @@ class ZenohMirror:
         due = self._scheduler.due(snap.time_s)
         if not due or not self._publishers:
             return
+        # Build every sample first, then put them back to back: zenoh then tends to
+        # send the burst in one batch, one write and one wake of its tx thread.
         matching = self._matching
+        ready: list[tuple[str, bytes]] = []
         for key in due:
             if not matching.get(key):
                 self.counters["unsubscribed"] += 1
                 continue
             stream = STREAMS[key]
             try:
-                msg = telemetry.ENCODERS[stream.message](snap, self.ctx)
-                data = dumps(stream.build(msg, snap))
-                self._publishers[key].put(data)
+                ready.append((key, dumps(stream.build(telemetry.ENCODERS[stream.message](snap, self.ctx), snap))))
+            except Exception as exc:   # a bug in an encoder: never into the loop
+                self._count_error(key, exc)
+        publishers = self._publishers
+        for key, data in ready:
+            try:
+                publishers[key].put(data)
                 self.counters["published"] += 1
-            except Exception as exc:   # a closed session, or a bug in an encoder: never into the loop
-                self.counters["publish_errors"] += 1
-                if self.counters["publish_errors"] == 1:
-                    self._log(f"zenoh: publishing {key} failed ({_first_line(exc)}); counting further failures")
+            except Exception as exc:   # a closed session: never into the loop
+                self._count_error(key, exc)
+
+    def _count_error(self, key: str, exc: Exception) -> None:
+        self.counters["publish_errors"] += 1
+        if self.counters["publish_errors"] == 1:
+            self._log(f"zenoh: publishing {key} failed ({_first_line(exc)}); counting further failures")
 
     def poll(self, vehicle: Any, timeout_s: float) -> None:
         if timeout_s <= 0 and self._queue.empty():   # the usual case, several times per wake-up: no exception
