@@ -173,17 +173,14 @@ def run_command(args: argparse.Namespace) -> int:
         if tlog is not None:
             tlog.close()
         return fail(f"cannot bind the MAVLink ports ({exc.strerror}); is instance {args.instance} already running?")
-    ports = []
-    # ---- zenoh mirror hook ----------------------------------------------------
-    # The zenoh helper's Port (gcs_bridge/zenoh_mirror.py) joins here; it goes
-    # first because the runtime lets only the last port block, and the MAVLink
-    # bridge is the one that waits on sockets.
+    # The bridge goes first: the runtime lets only the first port wait on input
+    # (the bridge's sockets), and runs timers in this order, so the zenoh mirror
+    # encodes right after the bridge, on warm caches.
+    ports = [bridge]
     if make_zenoh_port is not None:
         zenoh_port = make_zenoh_port(args, vehicle, sysid, ctx)
         if zenoh_port is not None:
             ports.append(zenoh_port)
-    # ----------------------------------------------------------------------------
-    ports.append(bridge)
 
     # show the real bound ports (--out links bind an ephemeral one)
     plans = [dataclasses.replace(p, bind=bridge.links[p.name].bound) for p in plans]

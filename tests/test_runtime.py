@@ -126,3 +126,42 @@ def test_long_stall_re_anchors_and_is_counted():
 def test_speed_must_be_positive():
     with pytest.raises(ValueError):
         Runtime(Vehicle(), [], speed=0.0)
+
+
+class RecordingPort:
+    """Notes, in one shared log, each timer it runs and each poll's timeout; a
+    poll moves the fake wall clock by its timeout, as real waiting would."""
+
+    def __init__(self, name, log, period_s, clock):
+        self.name, self.log, self.period_s, self.next_s, self.clock = name, log, period_s, 0.0, clock
+
+    def deadline(self):
+        return self.next_s
+
+    def on_timer(self, vehicle):
+        self.log.append((self.name, "timer", vehicle.steps))
+        self.next_s += self.period_s
+
+    def poll(self, vehicle, timeout_s):
+        self.log.append((self.name, "poll", timeout_s))
+        self.clock.t += timeout_s
+
+    def close(self):
+        pass
+
+
+def test_timers_run_in_port_order_and_only_the_first_port_waits():
+    clock = FakeClock()
+    log = []
+    ports = [RecordingPort("bridge", log, 0.02, clock), RecordingPort("mirror", log, 0.02, clock)]
+    Runtime(Vehicle(), ports, speed=1.0, duration_s=0.5, clock=clock).run()
+    timers = [(name, step) for name, kind, step in log if kind == "timer"]
+    assert len(timers) == 2 * 26                                  # t = 0, 0.02, ..., 0.5
+    assert all(a == ("bridge", s) and b == ("mirror", s) for (a, b), s in
+               zip(zip(timers[::2], timers[1::2]), (step for _, step in timers[::2])))
+    waits = [(name, t) for name, kind, t in log if kind == "poll" and t > 0]
+    assert waits and {name for name, _ in waits} == {"bridge"}
+    # each wait is preceded by the mirror being drained without waiting
+    for i, entry in enumerate(log):
+        if entry[1] == "poll" and entry[2] > 0:
+            assert log[i - 1] == ("mirror", "poll", 0.0)
