@@ -85,10 +85,27 @@ def bench_cpu_and_drift(seconds: float) -> dict[str, float]:
 
 def _cpu_of(pid: int) -> float:
     """User + system CPU seconds of a running process (Linux /proc)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    tick = os.sysconf("SC_CLK_TCK")
-    return (int(fields[11]) + int(fields[12])) / tick
+    return _stat_cpu_s(f"/proc/{pid}/stat")
+
+
+def cpu_by_thread(pid: int) -> dict[tuple[int, str], float]:
+    """User + system CPU seconds of each thread of a running process, keyed by
+    (thread id, thread name); threads that end between the reads are left out."""
+    out: dict[tuple[int, str], float] = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                name = f.read().strip()
+            out[(int(tid), name)] = _stat_cpu_s(f"/proc/{pid}/task/{tid}/stat")
+        except OSError:
+            continue
+    return out
+
+
+def _stat_cpu_s(path: str) -> float:
+    with open(path) as f:
+        fields = f.read().rsplit(")", 1)[1].split()   # the name in (...) may hold spaces
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def bench_setpoint_latency(seconds: float = 5.0) -> dict[str, float]:

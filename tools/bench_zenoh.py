@@ -1,21 +1,23 @@
 #!/usr/bin/env python3
 """Benchmark the zenoh mirror: cost per put, extra CPU at default rates, latency.
 
-    python tools/bench_zenoh.py [--seconds 5]
+    python tools/bench_zenoh.py [--seconds 20] [--reps 3]
 
 Prints figures, asserts nothing:
 
-1. microseconds per put: raw ``Publisher.put`` of an ATTITUDE-sized payload,
-   and the mirror's whole per-sample path (encode + JSON + put);
-2. extra CPU of the mirror at the API link's default rates: the same real-time
-   flight (x1) with and without the mirror, CPU seconds per wall second, with
-   a subscriber in another process so every sample really leaves;
+1. microseconds per put: raw ``Publisher.put`` of an ATTITUDE-sized payload in
+   a hot loop, and the mirror's per-sample work before the put (encode + JSON);
+2. extra CPU of the mirror at the API link's default rates: the CPU of a real
+   ``mavquad run`` process at x1 (MAVLink on, default rates) read from
+   /proc per thread, with zenoh off, with the mirror but nobody subscribed, and
+   with a subscriber in another process following every key; the three
+   alternate, ``--reps`` rounds of ``--seconds`` each, after a warm-up;
 3. latency from the vehicle's put to a subscriber callback in another local
    process (median and 99th percentile), time.monotonic on both sides (one
    system-wide clock on Linux).
 
-Sessions here are peers on loopback ports 7497-7499 with multicast scouting off;
-the subscriber process is started with ``spawn`` before any session exists here.
+Sessions are peers on loopback (7497 for 1 and 3, instance 91's 7538 for 2)
+with multicast scouting off; subscriber processes are started with ``spawn``.
 """
 
 from __future__ import annotations
@@ -24,17 +26,20 @@ import argparse
 import json
 import multiprocessing as mp
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # run from a checkout without installing
 
 BENCH_PORT = 7497
 
 
-def _subscriber(endpoint: str, key: str, ready, stop, results, max_run_s: float) -> None:
-    """Runs in a spawned process: record (topic, time_boot_ms, monotonic) per sample."""
+def _subscriber(endpoint: str, key: str, ready, stop, results, max_run_s: float, record: bool = True) -> None:
+    """Runs in a spawned process: record (topic, time_boot_ms, monotonic) per sample,
+    or with ``record=False`` only count the samples (a cheap consumer)."""
     import queue as _queue
 
     import zenoh
@@ -47,13 +52,19 @@ def _subscriber(endpoint: str, key: str, ready, stop, results, max_run_s: float)
     conf.insert_json5("connect/timeout_ms", "-1")
     conf.insert_json5("connect/exit_on_failure", "false")
     got: _queue.SimpleQueue = _queue.SimpleQueue()
+    count = [0]
     with zenoh.open(conf) as s:
         def on_sample(sample) -> None:
-            got.put((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+            if record:
+                got.put((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+            count[0] += 1
         sub = s.declare_subscriber(key, on_sample)
         ready.set()
         stop.wait(max_run_s)
         sub.undeclare()
+    if not record:
+        results.put(count[0])
+        return
     out = []
     while not got.empty():
         t, k, data = got.get()
@@ -105,8 +116,8 @@ def bench_encode(ctx, n: int = 5000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
-def run_flight(seconds: float, mirror) -> tuple[float, float]:
-    """A real-time hover, with the mirror as its only port or with no port; (cpu_s, wall_s)."""
+def run_flight(seconds: float, mirror) -> None:
+    """A real-time hover with the mirror as its only port (for the latency figures)."""
     from vehicle.interface import Arm, Takeoff
     from vehicle.runtime import Runtime
     from vehicle.sim import Vehicle
@@ -114,10 +125,91 @@ def run_flight(seconds: float, mirror) -> tuple[float, float]:
     v = Vehicle()
     v.submit(Arm())
     v.submit(Takeoff(3.0))
-    rt = Runtime(v, [mirror] if mirror is not None else [], speed=1.0, duration_s=seconds)
-    c0, w0 = time.process_time(), time.perf_counter()
-    rt.run()
-    return time.process_time() - c0, time.perf_counter() - w0
+    Runtime(v, [mirror], speed=1.0, duration_s=seconds).run()
+
+
+CPU_INSTANCE = 91            # MAVLink 18661 / 14671 -> 14631, zenoh tcp/127.0.0.1:7538, sysid 92
+CONFIGS = ("zenoh off", "mirror, nobody subscribed", "mirror, every key followed")
+WARM_UP_S = 3.0
+
+
+def vehicle_cpu(config: str, seconds: float, spawn_ctx) -> tuple[dict[str, float], float]:
+    """One `mavquad run` at x1 in the given configuration: per thread name, % of
+    one core over ``seconds`` after a warm-up; and samples/s a follower received."""
+    from gcs_bridge.bench_runtime import cpu_by_thread
+    from gcs_bridge.cli_run import READY_PREFIX
+
+    cmd = [sys.executable, "-m", "gcs_bridge.cli", "run", "--instance", str(CPU_INSTANCE),
+           "--duration", f"{seconds + WARM_UP_S + 30:g}"]          # a bound, should we be killed
+    if config == "zenoh off":
+        cmd.append("--no-zenoh")
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    sub = None
+    try:
+        deadline = time.monotonic() + 30.0
+        for line in proc.stdout:                                   # bounded by --duration
+            if line.startswith(READY_PREFIX) or time.monotonic() > deadline:
+                break
+        if config == "mirror, every key followed":
+            ready, stop, results = spawn_ctx.Event(), spawn_ctx.Event(), spawn_ctx.Queue()
+            sub = spawn_ctx.Process(target=_subscriber, args=(
+                f"tcp/127.0.0.1:{7447 + CPU_INSTANCE}", f"mavquad/{CPU_INSTANCE + 1}/**", ready, stop, results,
+                seconds + WARM_UP_S + 60, False))
+            sub.start()
+            ready.wait(30.0)
+        time.sleep(WARM_UP_S)
+        before, t0 = cpu_by_thread(proc.pid), time.monotonic()
+        time.sleep(seconds)
+        after, wall = cpu_by_thread(proc.pid), time.monotonic() - t0
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    received = 0.0
+    if sub is not None:
+        stop.set()
+        received = results.get(timeout=30.0) / (seconds + WARM_UP_S)
+        sub.join(timeout=10.0)
+    by_name: dict[str, float] = {}
+    for (tid, name), cpu in after.items():
+        label = "loop" if tid == proc.pid else name      # the main thread runs the vehicle and its ports
+        by_name[label] = by_name.get(label, 0.0) + (cpu - before.get((tid, name), 0.0)) / wall * 100.0
+    return by_name, received
+
+
+def bench_process_cpu(seconds: float, reps: int, spawn_ctx) -> None:
+    runs: dict[str, list[dict[str, float]]] = {c: [] for c in CONFIGS}
+    received: list[float] = []
+    for _ in range(reps):                      # alternate, so a slow phase of the machine hits all three
+        for config in CONFIGS:
+            by_name, rx = vehicle_cpu(config, seconds, spawn_ctx)
+            runs[config].append(by_name)
+            if rx:
+                received.append(rx)
+
+    def mean_of(config: str, label: str | None = None) -> float:
+        vals = [sum(r.values()) if label is None else r.get(label, 0.0) for r in runs[config]]
+        return statistics.mean(vals)
+
+    base = mean_of("zenoh off")
+    print(f"  CPU of `mavquad run` at x1 (MAVLink and the mirror at default rates), % of one core, "
+          f"mean of {reps} runs of {seconds:g} s:")
+    for config in CONFIGS:
+        total = mean_of(config)
+        each = " ".join(f"{sum(r.values()):.2f}" for r in runs[config])
+        line = f"    {config:28s} {total:5.2f} %  (runs: {each})"
+        if config != "zenoh off":
+            threads = sorted({k for r in runs[config] for k in r if k != "loop"})
+            zenoh_threads = sum(mean_of(config, k) for k in threads)
+            line += (f"  extra {total - base:+.2f}: loop thread {mean_of(config, 'loop') - mean_of('zenoh off', 'loop'):+.2f}, "
+                     f"zenoh's threads {zenoh_threads:.2f}")
+        if config == "mirror, every key followed" and received:
+            line += f"; the follower received {statistics.mean(received):.0f} samples/s"
+        print(line)
 
 
 class _TimedPublisher:
@@ -135,22 +227,25 @@ class _TimedPublisher:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=5.0, help="length of each real-time flight")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--seconds", type=float, default=20.0, help="length of each CPU measurement (after a warm-up)")
+    ap.add_argument("--reps", type=int, default=3, help="rounds of the three CPU configurations")
+    ap.add_argument("--latency-seconds", type=float, default=5.0, help="length of the latency flight")
     args = ap.parse_args(argv)
+    if args.seconds <= 0 or args.reps < 1 or args.latency_seconds <= 0:
+        ap.error("--seconds and --latency-seconds must be positive, --reps at least 1")
 
     endpoint = f"tcp/127.0.0.1:{BENCH_PORT}"
     ctx = mp.get_context("spawn")
     ready, stop, results = ctx.Event(), ctx.Event(), ctx.Queue()
-    sub = ctx.Process(target=_subscriber, args=(endpoint, "mavquad/1/*", ready, stop, results, 4 * args.seconds + 60))
+    sub = ctx.Process(target=_subscriber, args=(endpoint, "mavquad/1/*", ready, stop, results,
+                                                4 * args.latency_seconds + 60))
     sub.start()                      # before any session exists in this process
 
     from importlib.metadata import version
 
     from gcs_bridge.zenoh_mirror import ZenohMirror, zenoh_rates_hz
     from gcs_bridge.zenoh_session import ZenohOptions
-
-    cpu0, wall0 = run_flight(args.seconds, None)          # baseline: no zenoh at all
 
     mirror = ZenohMirror(ZenohOptions(listen=(endpoint,)), 1, log=lambda t: None)
     try:
@@ -168,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         sent: list = []
         for topic, pub in list(mirror._publishers.items()):
             mirror._publishers[topic] = _TimedPublisher(pub, topic, sent)
-        cpu1, wall1 = run_flight(args.seconds, mirror)
+        run_flight(args.latency_seconds, mirror)
         time.sleep(0.5)
     finally:
         mirror.close()
@@ -186,17 +281,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  mirror per sample before put, ATTITUDE encode + JSON:            {us_encode:6.2f} us")
     print(f"  default rates: {sum(rates.values()):.1f} samples/s over {len(rates)} keys "
           f"({', '.join(f'{k} {v:g}' for k, v in rates.items())})")
-    base, with_m = cpu0 / wall0 * 100.0, cpu1 / wall1 * 100.0
-    print(f"  CPU of the process, x1 hover for {args.seconds:g} s: without zenoh {base:5.1f} %, "
-          f"with the mirror {with_m:5.1f} %, extra {with_m - base:+5.1f} % of one core "
-          f"({(cpu1 / wall1 - cpu0 / wall0) * wall1 / max(1, len(sent)) * 1e6:.0f} us of CPU per sample sent)")
     if lat:
         p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
         print(f"  latency put -> subscriber callback in another process: median {statistics.median(lat):.0f} us, "
               f"p99 {p99:.0f} us ({len(lat)} of {len(sent)} samples matched)")
     else:
         print(f"  latency: no samples matched ({len(sent)} sent, {len(received)} received)")
-    print(f"  mirror counters: {mirror.counters}")
+    sys.stdout.flush()
+    bench_process_cpu(args.seconds, args.reps, ctx)
     return 0
 
 
