@@ -420,6 +420,8 @@ class StreamScheduler:
         self._defaults: dict[str, float] = {}
         self._rates: dict[str, float] = {}
         self._next_slot: dict[str, int] = {}
+        self._deadline: float | None = None   # cached: the runtime asks after every control step
+        self._deadline_stale = True
         for name, hz in rates_hz.items():
             if name not in available:
                 raise ValueError(f"no encoder for stream {name!r}")
@@ -461,6 +463,7 @@ class StreamScheduler:
             rate = self._defaults.get(name, 0.0)
         else:
             rate = min(float(hz), MAX_RATE_HZ)
+        self._deadline_stale = True
         if rate == 0.0:
             self._rates.pop(name, None)
             self._next_slot.pop(name, None)
@@ -479,9 +482,11 @@ class StreamScheduler:
         return -1 if rate is None else int(round(1e6 / rate))
 
     def deadline(self) -> float | None:
-        if not self._rates:
-            return None
-        return min(k / self._rates[n] for n, k in self._next_slot.items())
+        if self._deadline_stale:
+            rates = self._rates
+            self._deadline = min((k / rates[n] for n, k in self._next_slot.items()), default=None)
+            self._deadline_stale = False
+        return self._deadline
 
     def due(self, now_s: float) -> list[str]:
         """Streams whose slot has come, in a stable order (HEARTBEAT first)."""
@@ -491,4 +496,6 @@ class StreamScheduler:
             if k / rate <= now_s + 1e-9:
                 out.append(name)
                 self._next_slot[name] = max(k + 1, math.floor(now_s * rate + 1e-9) + 1)
+        if out:
+            self._deadline_stale = True
         return out

@@ -149,6 +149,19 @@ def test_set_interval_semantics():
     assert not sched.set_interval("ATTITUDE", math.nan)
 
 
+def test_deadline_follows_every_change_of_the_schedule():
+    sched = tm.StreamScheduler({"ATTITUDE": 10.0})
+    assert sched.deadline() == 0.0 and sched.deadline() == 0.0     # asked twice, nothing changed
+    sched.due(0.0)
+    assert sched.deadline() == pytest.approx(0.1)
+    assert sched.set_interval("ATTITUDE", 40.0, now_s=0.01)
+    assert sched.deadline() == pytest.approx(0.025)
+    assert sched.set_interval("ATTITUDE", -1)
+    assert sched.deadline() is None
+    assert sched.set_interval("ATTITUDE", 0, now_s=0.31)              # default again, next slot on its grid
+    assert sched.deadline() == pytest.approx(0.4)
+
+
 def test_disabled_everything_has_no_deadline():
     sched = tm.StreamScheduler({"HEARTBEAT": 1.0})
     sched.set_interval("HEARTBEAT", -1)
