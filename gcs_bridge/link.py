@@ -254,6 +254,7 @@ class MavlinkBridge:
         self.node = node
         self.links = {link.name: link for link in links}
         self._tlog = tlog
+        self._event_cursor = 0          # where this bridge is in the vehicle's event log
         self._selector = selectors.DefaultSelector()
         for link in links:
             self._selector.register(link.fileno(), selectors.EVENT_READ, link)
@@ -288,12 +289,17 @@ class MavlinkBridge:
         # (while the runtime catches up it polls every control step, so input
         # does not wait for the backlog)
         now = vehicle.time_s
-        self._deliver(self.node.events(vehicle.drain_events()))
+        self._send_events(vehicle)
         self._deliver(self.node.on_timer(now, vehicle.snapshot()))
 
     def poll(self, vehicle, timeout_s: float) -> None:
         if self._receive(vehicle, timeout_s):
-            self._deliver(self.node.events(vehicle.drain_events()))
+            self._send_events(vehicle)
+
+    def _send_events(self, vehicle) -> None:
+        events, self._event_cursor = vehicle.events_since(self._event_cursor)
+        if events:
+            self._deliver(self.node.events(events))
 
     def _receive(self, vehicle, timeout_s: float) -> bool:
         try:

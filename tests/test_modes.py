@@ -10,7 +10,7 @@ from vehicle.interface import (
     SetpointFrame, Takeoff,
 )
 from vehicle.params import ParameterStore
-from vehicle.sim import Vehicle
+from vehicle.sim import EVENT_LOG_LEN, Vehicle
 
 
 def stream(v, sp, seconds, rate_hz=20.0):
@@ -263,3 +263,22 @@ def test_offboard_on_the_ground_takes_off_on_a_climb_setpoint():
     assert v.snapshot().altitude_m == 0.0                    # idles on the ground
     stream(v, Setpoint(velocity_mps=(0.0, 0.0, -1.0)), 3.0)
     assert v.snapshot().altitude_m > 2.0
+
+
+def test_events_have_a_cursor_per_reader_and_a_bounded_log():
+    v = Vehicle()
+    v.fail_motor(1)
+    bridge, first = v.events_since(0)
+    assert [e.text for e in bridge] == ["Motor 1 failed"] and first == 1
+    v.fail_motor(2)
+    mirror, cursor = v.events_since(0)                  # a second reader still sees both
+    assert [e.text for e in mirror] == ["Motor 1 failed", "Motor 2 failed"] and cursor == 2
+    assert [e.text for e in v.events_since(first)[0]] == ["Motor 2 failed"]
+    assert v.events_since(cursor) == ([], 2)
+    assert [e.text for e in v.drain_events()] == ["Motor 1 failed", "Motor 2 failed"]   # its own cursor
+    assert v.drain_events() == []
+    for _ in range(EVENT_LOG_LEN + 10):                  # a reader far behind gets the newest only
+        v.fail_motor(3)
+    late, cursor = v.events_since(2)
+    assert len(late) == EVENT_LOG_LEN and cursor == EVENT_LOG_LEN + 12
+    assert late[0].time_boot_ms == 0 and late[0].severity.name == "CRITICAL"

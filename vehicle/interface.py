@@ -81,6 +81,11 @@ class CommandResult:
         return self.result == Result.ACCEPTED
 
 
+def boot_ms(time_s: float) -> int:
+    """Simulated seconds -> MAVLink's time_boot_ms (the 1e-6 keeps k/1000 s on k ms)."""
+    return int(time_s * 1000.0 + 1e-6)
+
+
 class Severity(enum.IntEnum):
     """Same numbers as MAVLink's MAV_SEVERITY."""
 
@@ -101,6 +106,10 @@ class Event:
     time_s: float
     severity: Severity
     text: str
+
+    @property
+    def time_boot_ms(self) -> int:
+        return boot_ms(self.time_s)
 
 
 class SetpointFrame(enum.Enum):
@@ -222,7 +231,7 @@ class Snapshot:
 
     @property
     def time_boot_ms(self) -> int:
-        return int(self.time_s * 1000.0 + 1e-6)
+        return boot_ms(self.time_s)
 
     @property
     def time_usec(self) -> int:

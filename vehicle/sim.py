@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import random
+from collections import deque
 
 from vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from vehicle.control import Controller, ControlOutput, Gains
@@ -19,6 +20,9 @@ from vehicle.interface import Battery, Command, CommandResult, Counters, Event, 
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
 from vehicle.plant import FullPlant
+
+
+EVENT_LOG_LEN = 256   # events kept for readers that lag (a STATUSTEXT burst is a few)
 
 
 class Wind:
@@ -74,6 +78,11 @@ class Vehicle:
         self._current_a = 0.0
         self._snapshot: Snapshot | None = None
         self._snapshot_step = -1
+        # Events for several readers (the MAVLink bridge, the zenoh mirror): the
+        # last EVENT_LOG_LEN, numbered from 0; each reader keeps its own cursor.
+        self._event_log: deque[Event] = deque(maxlen=EVENT_LOG_LEN)
+        self._events_logged = 0
+        self._drained_upto = 0
 
     # ---- time ----
 
@@ -95,8 +104,22 @@ class Vehicle:
         """Decide a command now; its effect starts at the next control step."""
         return self.modes.submit(command, self.time_s, self.plant.estimate())
 
+    def events_since(self, cursor: int) -> tuple[list[Event], int]:
+        """Events numbered ``cursor`` and later, and the cursor to pass next time.
+        Start from 0. A reader more than EVENT_LOG_LEN events behind gets the
+        newest EVENT_LOG_LEN only."""
+        if self.modes.events:
+            self._event_log.extend(self.modes.events)
+            self._events_logged += len(self.modes.events)
+            self.modes.events = []
+        first = self._events_logged - len(self._event_log)
+        if cursor >= self._events_logged:
+            return [], self._events_logged
+        return list(self._event_log)[max(0, cursor - first):], self._events_logged
+
     def drain_events(self) -> list[Event]:
-        events, self.modes.events = self.modes.events, []
+        """Events since the last drain_events (one reader's cursor, kept here)."""
+        events, self._drained_upto = self.events_since(self._drained_upto)
         return events
 
     def fail_motor(self, index: int) -> None:
