@@ -11,6 +11,7 @@ local_position_ned       LOCAL_POSITION_NED
 global_position_int      GLOBAL_POSITION_INT
 battery                  BATTERY_STATUS
 motors                   ACTUATOR_OUTPUT_STATUS, the 4 motor outputs 0..1
+statustext               the vehicle's messages to the operator, one per event
 status                   queryable: the latest full snapshot
 alive                    liveliness token while the vehicle runs
 cmd/<name>               commands in (put, or get with a payload), see zenoh_commands
@@ -54,6 +55,7 @@ from gcs_bridge.zenoh_commands import ParsedCommand, Rejection, parse_command, r
 from gcs_bridge.zenoh_payloads import (
     PayloadBuilder,
     dumps,
+    event_payload,
     heartbeat_payload,
     motors_payload,
     plain_payload,
@@ -66,7 +68,7 @@ from gcs_bridge.zenoh_session import (
     options_from_args,
     session_config,
 )
-from vehicle.interface import CommandResult, Result, Snapshot
+from vehicle.interface import CommandResult, Result, Snapshot, boot_ms
 
 __all__ = ["ZenohMirror", "add_zenoh_arguments", "make_zenoh_port", "STREAMS", "zenoh_rates_hz"]
 
@@ -97,6 +99,8 @@ def zenoh_rates_hz(link_rates_hz: Mapping[str, float] = telemetry.ONBOARD_RATES_
     """Per zenoh key, the rate of the matching stream on the MAVLink API link."""
     return {key: link_rates_hz[s.rate_of] for key, s in STREAMS.items() if link_rates_hz.get(s.rate_of, 0.0) > 0.0}
 
+
+EVENT_KEY = "statustext"   # the vehicle's events (STATUSTEXT on MAVLink), as they happen
 
 MAX_QUEUED = 1000          # callbacks refuse (and count) input beyond this backlog
 MAX_HANDLED_PER_POLL = 64  # a flood cannot keep poll() from returning to the loop
@@ -137,6 +141,7 @@ class ZenohMirror:
         self._publishers: dict[str, Any] = {}
         self._matching: dict[str, bool] = {}   # per key: does any subscriber match (set by zenoh threads)
         self._ack_publisher: Any = None
+        self._event_cursor = 0     # where the mirror is in the vehicle's event log
         self._entities: list[Any] = []      # subscribers, queryables, listeners, token: undeclared at close
         self._routers: set[str] = set()
         self._router_lost_said = False
@@ -217,7 +222,8 @@ class ZenohMirror:
         snap = vehicle.snapshot()
         self._latest = snap
         due = self._scheduler.due(snap.time_s)
-        if not due or not self._publishers:
+        events, self._event_cursor = vehicle.events_since(self._event_cursor)
+        if not (due or events) or not self._publishers:
             return
         # Build every sample first, then put them back to back: zenoh then tends to
         # send the burst in one batch, one write and one wake of its tx thread.
@@ -232,6 +238,11 @@ class ZenohMirror:
                 ready.append((key, dumps(stream.build(telemetry.ENCODERS[stream.message](snap, self.ctx), snap))))
             except Exception as exc:   # a bug in an encoder: never into the loop
                 self._count_error(key, exc)
+        if events:
+            if matching.get(EVENT_KEY):
+                ready.extend((EVENT_KEY, dumps(event_payload(e))) for e in events)
+            else:
+                self.counters["unsubscribed"] += len(events)
         publishers = self._publishers
         for key, data in ready:
             try:
@@ -301,7 +312,7 @@ class ZenohMirror:
             "accepted": result.accepted,
             "result": result.result.name,
             "reason": result.reason,
-            "time_boot_ms": int(vehicle.time_s * 1000.0 + 1e-6),
+            "time_boot_ms": boot_ms(vehicle.time_s),
         }
         if request_id is not None:
             ack["id"] = request_id
@@ -341,7 +352,7 @@ class ZenohMirror:
         self._session = session
         enc = zenoh.Encoding.APPLICATION_JSON
         drop = zenoh.CongestionControl.DROP
-        for key in STREAMS:
+        for key in (*STREAMS, EVENT_KEY):
             pub = session.declare_publisher(f"{self.base}/{key}", encoding=enc, congestion_control=drop)
             self._entities.append(pub.declare_matching_listener(self._matching_callback(key)))
             self._matching[key] = pub.matching_status.matching   # read after declaring: no change is missed

@@ -19,7 +19,7 @@ from operator import attrgetter
 from struct import Struct
 from typing import Any
 
-from vehicle.interface import Setpoint, Snapshot
+from vehicle.interface import Event, Setpoint, Snapshot
 
 Payload = dict[str, Any]
 
@@ -96,6 +96,17 @@ def motors_payload(msg: Any, snap: Snapshot) -> Payload:
     active = int(d["active"])
     d["actuator"] = d["actuator"][: active.bit_length()]
     return d
+
+
+def event_payload(event: Event) -> Payload:
+    """A vehicle event as STATUSTEXT's fields: severity (MAV_SEVERITY) and the
+    whole text (MAVLink cuts it into 50-byte chunks), plus its name and time."""
+    return {
+        "severity": int(event.severity),
+        "severity_name": event.severity.name,
+        "text": event.text,
+        "time_boot_ms": event.time_boot_ms,
+    }
 
 
 def status_payload(snap: Snapshot, sysid: int, bridge_counters: dict[str, int]) -> Payload:

@@ -13,11 +13,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge import telemetry
 from gcs_bridge.zenoh_commands import ParsedCommand, Rejection, parse_command, request_id_of
 from gcs_bridge.zenoh_mirror import STREAMS, zenoh_rates_hz
-from gcs_bridge.zenoh_payloads import dumps, message_payload, status_payload
+from gcs_bridge.zenoh_payloads import dumps, event_payload, message_payload, status_payload
 from gcs_bridge.zenoh_session import ZenohOptions, ZenohOptionsError, options_from_args
 from vehicle.interface import (
     Arm,
     Disarm,
+    Event,
     FlightMode,
     Land,
     ReturnToLaunch,
@@ -25,6 +26,7 @@ from vehicle.interface import (
     SetpointCommand,
     SetpointFrame,
     SetMode,
+    Severity,
     Takeoff,
 )
 
@@ -171,6 +173,13 @@ def test_heartbeat_says_armed_mode_and_landed_state_in_words(make_snapshot):
     payload = STREAMS["heartbeat"].build(msg, snap)
     assert payload["armed"] is True and payload["mode"] == "OFFBOARD" and payload["landed_state"] == "ON_GROUND"
     assert payload["custom_mode"] == FlightMode.OFFBOARD.px4_custom_mode
+
+
+def test_an_event_keeps_its_whole_text_and_says_its_severity():
+    text = "Failsafe: offboard setpoints lost for 0.5 s, switching to HOLD (" + "x" * 60 + ")"
+    payload = event_payload(Event(12.3456, Severity.WARNING, text))
+    assert payload == {"severity": 4, "severity_name": "WARNING", "text": text, "time_boot_ms": 12345}
+    assert json.loads(dumps(payload)) == payload
 
 
 def test_status_is_json_even_with_nan_and_carries_counters(make_snapshot):

@@ -83,9 +83,11 @@ conf.insert_json5("mode", json.dumps(spec.get("mode", "peer")))
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("listen/endpoints", "[]")
 conf.insert_json5("connect/endpoints", json.dumps(spec["connect"]))
-acks = []
+acks, texts = [], []
 with zenoh.open(conf) as s:
     sub = s.declare_subscriber(spec["base"] + "/cmd/ack", lambda smp: acks.append(json.loads(smp.payload.to_bytes())))
+    sub_texts = s.declare_subscriber(spec["base"] + "/statustext",
+                                     lambda smp: texts.append(json.loads(smp.payload.to_bytes())))
     time.sleep(1.0)
     for op, key, payload in spec["ops"]:
         if op == "put":
@@ -102,18 +104,22 @@ with zenoh.open(conf) as s:
             print(json.dumps({"get": key, "replies": replies}), flush=True)
     time.sleep(1.0)
     sub.undeclare()
+    sub_texts.undeclare()
 for a in acks:
     print(json.dumps({"ack": a}), flush=True)
+for t in texts:
+    print(json.dumps({"statustext": t}), flush=True)
 '''
 
 
-def probe(connect: list[str], base: str, ops: list, timeout_s: float = 60.0) -> tuple[list[dict], list[dict]]:
-    """Run PROBE in its own process: (get replies, acks seen on cmd/ack)."""
+def probe(connect: list[str], base: str, ops: list, timeout_s: float = 60.0) -> tuple[list[dict], list[dict], list[dict]]:
+    """Run PROBE in its own process: (get replies, acks seen on cmd/ack, samples of statustext)."""
     proc = spawn(["-c", PROBE, json.dumps({"connect": connect, "base": base, "ops": ops})])
     code, out, err = finish(proc, timeout_s)
     assert code == 0, err
     lines = json_lines(out)
-    return [x for x in lines if "get" in x], [x["ack"] for x in lines if "ack" in x]
+    return ([x for x in lines if "get" in x], [x["ack"] for x in lines if "ack" in x],
+            [x["statustext"] for x in lines if "statustext" in x])
 
 
 class MavlinkApi:
@@ -229,7 +235,7 @@ def test_liveliness_status_and_only_followed_keys_are_built(zenoh_vehicle, proce
     processes.append(sub)
     time.sleep(1.0)
     v = zenoh_vehicle(21, speed=2)
-    gets, _ = probe([peer_ep(21)], "mavquad/22", [["get", "status", None]])
+    gets, _, _ = probe([peer_ep(21)], "mavquad/22", [["get", "status", None]])
     status = gets[0]["replies"][0]
     assert status["sysid"] == 22 and status["mode"] == "HOLD" and status["armed"] is False
     assert status["landed_state"] == "ON_GROUND" and status["time_boot_ms"] > 0
@@ -269,7 +275,7 @@ def test_zenoh_velocity_commands_fly_the_vehicle_north(zenoh_vehicle, mavlink_ap
     assert abs(max(abs(p.y) for p in positions)) < 0.5     # and went north, not east
 
 
-def test_bad_commands_are_rejected_with_a_reason(zenoh_vehicle):
+def test_bad_commands_are_rejected_with_a_reason_and_warnings_arrive_as_statustext(zenoh_vehicle):
     zenoh_vehicle(25, speed=2)
     ops = [
         ["put", "cmd/velocity", "{not json"],
@@ -281,9 +287,10 @@ def test_bad_commands_are_rejected_with_a_reason(zenoh_vehicle):
         ["put", "cmd/selfdestruct", "{}"],
         ["get", "cmd/takeoff", '{"altitude": 1e6}'],       # above MQ_ALT_MAX: the vehicle denies it
         ["get", "status", None],
+        ["get", "cmd/takeoff", '{"altitude": 1}'],         # accepted, raised to MIS_TAKEOFF_ALT with a warning
     ]
-    gets, acks = probe([peer_ep(25)], "mavquad/26", ops)
-    assert len(acks) == 8 and not any(a["accepted"] for a in acks)
+    gets, acks, texts = probe([peer_ep(25)], "mavquad/26", ops)
+    assert len(acks) == 9 and [a["accepted"] for a in acks].count(True) == 1
     by_id = {a.get("id"): a for a in acks}
     assert "NaN is not a finite number" in by_id[1]["reason"]
     assert by_id[2]["result"] == "DENIED" and by_id[2]["reason"]          # the vehicle's speed limit
@@ -297,6 +304,12 @@ def test_bad_commands_are_rejected_with_a_reason(zenoh_vehicle):
     counters = gets[1]["replies"][0]["counters"]["zenoh"]
     assert counters["commands"] == 8 and counters["commands_accepted"] == 0
     assert counters["commands_malformed"] + counters["commands_denied"] == 8
+    assert gets[2]["replies"][0]["accepted"] is True
+    # the vehicle's own words, whole, as STATUSTEXT carries them on MAVLink
+    warning = [t for t in texts if "minimum takeoff altitude" in t["text"]]
+    assert len(warning) == 1, texts
+    assert warning[0]["severity"] == 4 and warning[0]["severity_name"] == "WARNING"
+    assert warning[0]["time_boot_ms"] > 0
 
 
 # ---- failure does not reach the flight ------------------------------------------------

@@ -25,6 +25,7 @@ import zenoh
 PEER_BASE_PORT = 7447
 ROUTER_ENDPOINT = "tcp/127.0.0.1:7446"
 MAX_SAMPLES_PER_TICK = 100_000   # bound the drain between two refreshes
+MESSAGE_WIDTH = 48               # of the vehicle's last statustext, in the table
 
 
 def session_config(mode: str, connect: list[str]) -> zenoh.Config:
@@ -73,6 +74,7 @@ class Row:
         att = self.latest.get("attitude", {})
         pos = self.latest.get("local_position_ned", {})
         bat = self.latest.get("battery", {})
+        text = self.latest.get("statustext", {}).get("text", "")
         alive = {True: "up", False: "GONE", None: "?"}[self.alive]
         rate = len(self.rate_window) / 2.0 if self.rate_window else 0.0
         age = now - self.last_wall if self.last_wall else math.inf
@@ -81,12 +83,13 @@ class Row:
             f"{_f(pos.get('x')):>8} {_f(pos.get('y')):>8} {_f(_neg(pos.get('z'))):>7} "
             f"{_deg(att.get('roll')):>6} {_deg(att.get('pitch')):>6} {_deg(att.get('yaw')):>6} "
             f"{_pct(bat.get('battery_remaining')):>5} {rate:>6.1f} {_f(pos.get('time_boot_ms', 0) / 1000.0, 1):>8} "
-            f"{_f(age, 1):>5}"
+            f"{_f(age, 1):>5}  {text[:MESSAGE_WIDTH]}"
         )
 
 
 HEADER = (f"{'sysid':>5} {'live':>4} {'mode':>8} {'armed':>5} {'landed':>9} {'north_m':>8} {'east_m':>8} "
-          f"{'alt_m':>7} {'roll':>6} {'pitch':>6} {'yaw':>6} {'batt':>5} {'att_hz':>6} {'sim_s':>8} {'age_s':>5}")
+          f"{'alt_m':>7} {'roll':>6} {'pitch':>6} {'yaw':>6} {'batt':>5} {'att_hz':>6} {'sim_s':>8} {'age_s':>5}  "
+          "last message")
 
 
 def _f(v, digits: int = 2) -> str:
