@@ -46,12 +46,8 @@ def bench_cpu_and_drift(seconds: float) -> dict[str, float]:
     api_port = 14580 + INSTANCE
     cmd = [sys.executable, "-m", "gcs_bridge.cli", "run", "--instance", str(INSTANCE), "--no-zenoh",
            "--duration", f"{seconds + 3.0:g}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc = start_vehicle(cmd)
     try:
-        deadline = time.monotonic() + 30.0
-        for line in proc.stdout:                       # bounded by the vehicle's own --duration
-            if line.startswith("mavquad ready:") or time.monotonic() > deadline:
-                break
         conn = _client(api_port)
         offsets: list[tuple[float, float]] = []        # (wall, wall - sim)
         t0 = time.monotonic()
@@ -70,17 +66,35 @@ def bench_cpu_and_drift(seconds: float) -> dict[str, float]:
         cpu = _cpu_of(proc.pid) - cpu0
         conn.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
     start = [o for t, o in offsets if t - t0 < WINDOW_S]
     end = [o for t, o in offsets if t - t0 > wall - WINDOW_S]
     drift_ms = (min(end) - min(start)) * 1000.0 if start and end else float("nan")
     return {"runtime_seconds": wall, "runtime_cpu_percent": 100.0 * cpu / wall, "pacing_drift_ms": drift_ms,
             "telemetry_messages": float(len(offsets))}
+
+
+def start_vehicle(cmd: list[str], cwd: str | None = None) -> subprocess.Popen:
+    """Start `mavquad run` (cmd should bound it with --duration); return once it
+    prints its ready line, or after 30 s."""
+    from gcs_bridge.cli_run import READY_PREFIX
+
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 30.0
+    for line in proc.stdout:                       # bounded by the vehicle's own --duration
+        if line.startswith(READY_PREFIX) or time.monotonic() > deadline:
+            break
+    return proc
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def _cpu_of(pid: int) -> float:

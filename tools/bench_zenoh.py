@@ -26,7 +26,6 @@ import argparse
 import json
 import multiprocessing as mp
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -136,21 +135,15 @@ WARM_UP_S = 3.0
 def vehicle_cpu(config: str, seconds: float, spawn_ctx) -> tuple[dict[str, float], float]:
     """One `mavquad run` at x1 in the given configuration: per thread name, % of
     one core over ``seconds`` after a warm-up; and samples/s a follower received."""
-    from gcs_bridge.bench_runtime import cpu_by_thread
-    from gcs_bridge.cli_run import READY_PREFIX
+    from gcs_bridge.bench_runtime import cpu_by_thread, start_vehicle, stop_process
 
     cmd = [sys.executable, "-m", "gcs_bridge.cli", "run", "--instance", str(CPU_INSTANCE),
            "--duration", f"{seconds + WARM_UP_S + 30:g}"]          # a bound, should we be killed
     if config == "zenoh off":
         cmd.append("--no-zenoh")
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    proc = start_vehicle(cmd, cwd=str(REPO))
     sub = None
     try:
-        deadline = time.monotonic() + 30.0
-        for line in proc.stdout:                                   # bounded by --duration
-            if line.startswith(READY_PREFIX) or time.monotonic() > deadline:
-                break
         if config == "mirror, every key followed":
             ready, stop, results = spawn_ctx.Event(), spawn_ctx.Event(), spawn_ctx.Queue()
             sub = spawn_ctx.Process(target=_subscriber, args=(
@@ -163,12 +156,7 @@ def vehicle_cpu(config: str, seconds: float, spawn_ctx) -> tuple[dict[str, float
         time.sleep(seconds)
         after, wall = cpu_by_thread(proc.pid), time.monotonic() - t0
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
     received = 0.0
     if sub is not None:
         stop.set()
