@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark the zenoh mirror: cost per put, extra CPU at default rates, latency.
 
-    python tools/bench_zenoh.py [--seconds 20] [--reps 3]
+    python tools/bench_zenoh.py [--seconds 20] [--reps 3] [--cpu both|side-by-side|in-turn]
 
 Prints figures, asserts nothing:
 
@@ -10,14 +10,16 @@ Prints figures, asserts nothing:
 2. extra CPU of the mirror at the API link's default rates: the CPU of a real
    ``mavquad run`` process at x1 (MAVLink on, default rates) read from
    /proc per thread, with zenoh off, with the mirror but nobody subscribed, and
-   with a subscriber in another process following every key; the three
-   alternate, ``--reps`` rounds of ``--seconds`` each, after a warm-up;
+   with a subscriber in another process following every key; ``--reps`` rounds
+   of ``--seconds`` each, after a warm-up. Side by side (the three at once, so
+   drifts in the machine's load cancel) and in turn (one at a time on an
+   otherwise idle machine, where each wake-up costs the most);
 3. latency from the vehicle's put to a subscriber callback in another local
    process (median and 99th percentile), time.monotonic on both sides (one
    system-wide clock on Linux).
 
-Sessions are peers on loopback (7497 for 1 and 3, instance 91's 7538 for 2)
-with multicast scouting off; subscriber processes are started with ``spawn``.
+Sessions are peers on loopback (7497 for 1 and 3, instances 91-93 on 7538-7540
+for 2) with multicast scouting off; subscriber processes are started with ``spawn``.
 """
 
 from __future__ import annotations
@@ -127,55 +129,68 @@ def run_flight(seconds: float, mirror) -> None:
     Runtime(v, [mirror], speed=1.0, duration_s=seconds).run()
 
 
-CPU_INSTANCE = 91            # MAVLink 18661 / 14671 -> 14631, zenoh tcp/127.0.0.1:7538, sysid 92
-CONFIGS = ("zenoh off", "mirror, nobody subscribed", "mirror, every key followed")
+# one vehicle instance per configuration, so they can also run side by side:
+# instance N binds MAVLink 18570+N / 14580+N, zenoh tcp/127.0.0.1:(7447+N), sysid N+1
+CONFIGS = {"zenoh off": 91, "mirror, nobody subscribed": 92, "mirror, every key followed": 93}
+FOLLOWED = "mirror, every key followed"
 WARM_UP_S = 3.0
 
 
-def vehicle_cpu(config: str, seconds: float, spawn_ctx) -> tuple[dict[str, float], float]:
-    """One `mavquad run` at x1 in the given configuration: per thread name, % of
-    one core over ``seconds`` after a warm-up; and samples/s a follower received."""
+def measure(configs: list[str], seconds: float, spawn_ctx) -> tuple[dict[str, dict[str, float]], float]:
+    """`mavquad run` at x1 for each configuration at once: per configuration and
+    thread, % of one core over ``seconds`` after a warm-up; and the samples/s
+    the follower of every key received (0 if it was not among them)."""
     from gcs_bridge.bench_runtime import cpu_by_thread, start_vehicle, stop_process
 
-    cmd = [sys.executable, "-m", "gcs_bridge.cli", "run", "--instance", str(CPU_INSTANCE),
-           "--duration", f"{seconds + WARM_UP_S + 30:g}"]          # a bound, should we be killed
-    if config == "zenoh off":
-        cmd.append("--no-zenoh")
-    proc = start_vehicle(cmd, cwd=str(REPO))
+    procs = {}
     sub = None
     try:
-        if config == "mirror, every key followed":
+        for config in configs:
+            cmd = [sys.executable, "-m", "gcs_bridge.cli", "run", "--instance", str(CONFIGS[config]),
+                   "--duration", f"{seconds + WARM_UP_S + 30:g}"]      # a bound, should we be killed
+            if config == "zenoh off":
+                cmd.append("--no-zenoh")
+            procs[config] = start_vehicle(cmd, cwd=str(REPO))
+        if FOLLOWED in configs:
+            instance = CONFIGS[FOLLOWED]
             ready, stop, results = spawn_ctx.Event(), spawn_ctx.Event(), spawn_ctx.Queue()
             sub = spawn_ctx.Process(target=_subscriber, args=(
-                f"tcp/127.0.0.1:{7447 + CPU_INSTANCE}", f"mavquad/{CPU_INSTANCE + 1}/**", ready, stop, results,
+                f"tcp/127.0.0.1:{7447 + instance}", f"mavquad/{instance + 1}/**", ready, stop, results,
                 seconds + WARM_UP_S + 60, False))
             sub.start()
             ready.wait(30.0)
         time.sleep(WARM_UP_S)
-        before, t0 = cpu_by_thread(proc.pid), time.monotonic()
+        before, t0 = {c: cpu_by_thread(p.pid) for c, p in procs.items()}, time.monotonic()
         time.sleep(seconds)
-        after, wall = cpu_by_thread(proc.pid), time.monotonic() - t0
+        after, wall = {c: cpu_by_thread(p.pid) for c, p in procs.items()}, time.monotonic() - t0
     finally:
-        stop_process(proc)
+        for proc in procs.values():
+            stop_process(proc)
     received = 0.0
     if sub is not None:
         stop.set()
         received = results.get(timeout=30.0) / (seconds + WARM_UP_S)
         sub.join(timeout=10.0)
-    by_name: dict[str, float] = {}
-    for (tid, name), cpu in after.items():
-        label = "loop" if tid == proc.pid else name      # the main thread runs the vehicle and its ports
-        by_name[label] = by_name.get(label, 0.0) + (cpu - before.get((tid, name), 0.0)) / wall * 100.0
-    return by_name, received
+    out: dict[str, dict[str, float]] = {}
+    for config, proc in procs.items():
+        by_name = out[config] = {}
+        for (tid, name), cpu in after[config].items():
+            label = "loop" if tid == proc.pid else name      # the main thread runs the vehicle and its ports
+            by_name[label] = by_name.get(label, 0.0) + (cpu - before[config].get((tid, name), 0.0)) / wall * 100.0
+    return out, received
 
 
-def bench_process_cpu(seconds: float, reps: int, spawn_ctx) -> None:
+def bench_process_cpu(seconds: float, reps: int, side_by_side: bool, spawn_ctx) -> None:
     runs: dict[str, list[dict[str, float]]] = {c: [] for c in CONFIGS}
     received: list[float] = []
-    for _ in range(reps):                      # alternate, so a slow phase of the machine hits all three
-        for config in CONFIGS:
-            by_name, rx = vehicle_cpu(config, seconds, spawn_ctx)
-            runs[config].append(by_name)
+    for _ in range(reps):
+        # side by side: the three at once, so the machine's load changes hit all three alike;
+        # in turn: one at a time on an otherwise idle machine, alternating
+        batches = [list(CONFIGS)] if side_by_side else [[c] for c in CONFIGS]
+        for batch in batches:
+            by_config, rx = measure(batch, seconds, spawn_ctx)
+            for config, by_name in by_config.items():
+                runs[config].append(by_name)
             if rx:
                 received.append(rx)
 
@@ -184,7 +199,8 @@ def bench_process_cpu(seconds: float, reps: int, spawn_ctx) -> None:
         return statistics.mean(vals)
 
     base = mean_of("zenoh off")
-    print(f"  CPU of `mavquad run` at x1 (MAVLink and the mirror at default rates), % of one core, "
+    how = "side by side" if side_by_side else "one at a time, in turn"
+    print(f"  CPU of `mavquad run` at x1 (MAVLink and the mirror at default rates), {how}, % of one core, "
           f"mean of {reps} runs of {seconds:g} s:")
     for config in CONFIGS:
         total = mean_of(config)
@@ -195,9 +211,9 @@ def bench_process_cpu(seconds: float, reps: int, spawn_ctx) -> None:
             zenoh_threads = sum(mean_of(config, k) for k in threads)
             line += (f"  extra {total - base:+.2f}: loop thread {mean_of(config, 'loop') - mean_of('zenoh off', 'loop'):+.2f}, "
                      f"zenoh's threads {zenoh_threads:.2f}")
-        if config == "mirror, every key followed" and received:
+        if config == FOLLOWED and received:
             line += f"; the follower received {statistics.mean(received):.0f} samples/s"
-        print(line)
+        print(line, flush=True)
 
 
 class _TimedPublisher:
@@ -218,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each CPU measurement (after a warm-up)")
     ap.add_argument("--reps", type=int, default=3, help="rounds of the three CPU configurations")
+    ap.add_argument("--cpu", choices=("both", "side-by-side", "in-turn"), default="both",
+                    help="run the three CPU configurations side by side, one at a time in turn, or both (default)")
     ap.add_argument("--latency-seconds", type=float, default=5.0, help="length of the latency flight")
     args = ap.parse_args(argv)
     if args.seconds <= 0 or args.reps < 1 or args.latency_seconds <= 0:
@@ -276,7 +294,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"  latency: no samples matched ({len(sent)} sent, {len(received)} received)")
     sys.stdout.flush()
-    bench_process_cpu(args.seconds, args.reps, ctx)
+    if args.cpu in ("both", "side-by-side"):
+        bench_process_cpu(args.seconds, args.reps, True, ctx)
+    if args.cpu in ("both", "in-turn"):
+        bench_process_cpu(args.seconds, args.reps, False, ctx)
     return 0
 
 
