@@ -157,8 +157,8 @@ def test_timers_run_in_port_order_and_only_the_first_port_waits():
     Runtime(Vehicle(), ports, speed=1.0, duration_s=0.5, clock=clock).run()
     timers = [(name, step) for name, kind, step in log if kind == "timer"]
     assert len(timers) == 2 * 26                                  # t = 0, 0.02, ..., 0.5
-    assert all(a == ("bridge", s) and b == ("mirror", s) for (a, b), s in
-               zip(zip(timers[::2], timers[1::2]), (step for _, step in timers[::2])))
+    for (first, step), (second, same_step) in zip(timers[::2], timers[1::2]):
+        assert (first, second) == ("bridge", "mirror") and step == same_step   # same wake-up, bridge first
     waits = [(name, t) for name, kind, t in log if kind == "poll" and t > 0]
     assert waits and {name for name, _ in waits} == {"bridge"}
     # each wait is preceded by the mirror being drained without waiting
