@@ -56,9 +56,9 @@ from gcs_bridge.zenoh_payloads import (
     PayloadBuilder,
     dumps,
     event_payload,
-    heartbeat_payload,
-    motors_payload,
-    plain_payload,
+    heartbeat_json,
+    motors_json,
+    plain_json,
     status_payload,
 )
 from gcs_bridge.zenoh_session import (
@@ -79,19 +79,19 @@ class Stream:
 
     message: str          # name in telemetry.ENCODERS
     rate_of: str          # the MAVLink stream whose API-link rate this key follows
-    build: PayloadBuilder
+    build: PayloadBuilder  # -> the JSON bytes to put
 
 
 STREAMS: dict[str, Stream] = {
-    "heartbeat": Stream("HEARTBEAT", "HEARTBEAT", heartbeat_payload),
-    "attitude": Stream("ATTITUDE", "ATTITUDE", plain_payload),
-    "attitude_quaternion": Stream("ATTITUDE_QUATERNION", "ATTITUDE_QUATERNION", plain_payload),
-    "local_position_ned": Stream("LOCAL_POSITION_NED", "LOCAL_POSITION_NED", plain_payload),
-    "global_position_int": Stream("GLOBAL_POSITION_INT", "GLOBAL_POSITION_INT", plain_payload),
-    "battery": Stream("BATTERY_STATUS", "BATTERY_STATUS", plain_payload),
+    "heartbeat": Stream("HEARTBEAT", "HEARTBEAT", heartbeat_json),
+    "attitude": Stream("ATTITUDE", "ATTITUDE", plain_json),
+    "attitude_quaternion": Stream("ATTITUDE_QUATERNION", "ATTITUDE_QUATERNION", plain_json),
+    "local_position_ned": Stream("LOCAL_POSITION_NED", "LOCAL_POSITION_NED", plain_json),
+    "global_position_int": Stream("GLOBAL_POSITION_INT", "GLOBAL_POSITION_INT", plain_json),
+    "battery": Stream("BATTERY_STATUS", "BATTERY_STATUS", plain_json),
     # The API link streams motors as SERVO_OUTPUT_RAW (PWM); zenoh gives the 0..1
     # outputs of ACTUATOR_OUTPUT_STATUS, at the same rate.
-    "motors": Stream("ACTUATOR_OUTPUT_STATUS", "SERVO_OUTPUT_RAW", motors_payload),
+    "motors": Stream("ACTUATOR_OUTPUT_STATUS", "SERVO_OUTPUT_RAW", motors_json),
 }
 
 
@@ -235,7 +235,7 @@ class ZenohMirror:
                 continue
             stream = STREAMS[key]
             try:
-                ready.append((key, dumps(stream.build(telemetry.ENCODERS[stream.message](snap, self.ctx), snap))))
+                ready.append((key, stream.build(telemetry.ENCODERS[stream.message](snap, self.ctx), snap)))
             except Exception as exc:   # a bug in an encoder: never into the loop
                 self._count_error(key, exc)
         if events:

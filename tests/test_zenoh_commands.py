@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge import telemetry
 from gcs_bridge.zenoh_commands import ParsedCommand, Rejection, parse_command, request_id_of
 from gcs_bridge.zenoh_mirror import STREAMS, zenoh_rates_hz
-from gcs_bridge.zenoh_payloads import dumps, event_payload, message_payload, status_payload
+from gcs_bridge.zenoh_payloads import dumps, event_payload, message_json, message_payload, status_payload
 from gcs_bridge.zenoh_session import ZenohOptions, ZenohOptionsError, options_from_args
 from vehicle.interface import (
     Arm,
@@ -137,16 +137,15 @@ def test_payload_numbers_are_what_a_mavlink_receiver_decodes(make_snapshot):
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     for key, stream in STREAMS.items():
         msg = telemetry.ENCODERS[stream.message](snap, ctx)
-        payload = stream.build(msg, snap)
+        payload = json.loads(stream.build(msg, snap))     # what a subscriber gets
         decoded = mav.decode(bytearray(msg.pack(mav))).to_dict()
         del decoded["mavpackettype"]
         for field, value in decoded.items():
             if key == "motors" and field == "actuator":
                 assert payload[field] == value[:4]
             else:
-                assert payload[field] == value, (key, field)
+                assert payload[field] == value and type(payload[field]) is type(value), (key, field)
         assert payload["time_boot_ms"] == 12345
-        assert json.loads(dumps(payload)) == payload
 
 
 def test_every_encoded_message_and_a_text_decode_the_same_as_in_pymavlink(make_snapshot):
@@ -165,12 +164,24 @@ def test_every_encoded_message_and_a_text_decode_the_same_as_in_pymavlink(make_s
         for field, value in decoded.items():
             assert payload[field] == value and type(payload[field]) is type(value), (msg.get_type(), field)
         assert json.loads(dumps(payload)) == payload
+        # the JSON written from the template is the JSON encoder's, byte for byte
+        assert message_json(msg, 3210) == dumps(payload), msg.get_type()
+
+
+def test_a_nan_or_inf_field_is_published_as_null():
+    """The template cannot write NaN (JSON has none): such a message takes the dict path."""
+    nan_roll = mavlink2.MAVLink_attitude_message(100, math.nan, 0.5, 1.0, 0.0, 0.0, 0.0)
+    inf_q = mavlink2.MAVLink_attitude_quaternion_message(100, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                                         (0.0, math.inf, 0.0, 0.0))
+    assert json.loads(message_json(nan_roll, 100)) == {
+        "time_boot_ms": 100, "roll": None, "pitch": 0.5, "yaw": 1.0, "rollspeed": 0.0, "pitchspeed": 0.0, "yawspeed": 0.0}
+    assert json.loads(message_json(inf_q, 100))["repr_offset_q"] == [0.0, None, 0.0, 0.0]
 
 
 def test_heartbeat_says_armed_mode_and_landed_state_in_words(make_snapshot):
     snap = make_snapshot(armed=True, mode=FlightMode.OFFBOARD)
     msg = telemetry.encode_heartbeat(snap, telemetry.TelemetryContext())
-    payload = STREAMS["heartbeat"].build(msg, snap)
+    payload = json.loads(STREAMS["heartbeat"].build(msg, snap))
     assert payload["armed"] is True and payload["mode"] == "OFFBOARD" and payload["landed_state"] == "ON_GROUND"
     assert payload["custom_mode"] == FlightMode.OFFBOARD.px4_custom_mode
 
