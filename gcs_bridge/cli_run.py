@@ -132,7 +132,7 @@ def _banner(args, sysid: int, plans, speed: float | None) -> list[str]:
 
 def run_command(args: argparse.Namespace) -> int:
     from gcs_bridge.link import MavlinkBridge, default_link_plans
-    from gcs_bridge.telemetry import TelemetryContext
+    from gcs_bridge.telemetry import MessageCache, TelemetryContext
     from gcs_bridge.tlog import TlogWriter
     from vehicle.airframe import DEFAULT_AIRFRAME, AirframeError, load_airframe
     from vehicle.params import ParameterError, ParameterStore
@@ -160,6 +160,7 @@ def run_command(args: argparse.Namespace) -> int:
     vehicle = Vehicle(airframe, params, seed=args.seed)
     lat, lon, alt = args.home
     ctx = TelemetryContext(sysid=sysid, home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt)
+    messages = MessageCache(ctx)   # one encode per message and instant, for the bridge and the mirror
     plans = default_link_plans(args.instance, bind_host=args.bind, outs=tuple(args.out))
     tlog = None
     if args.log:
@@ -168,7 +169,7 @@ def run_command(args: argparse.Namespace) -> int:
         except OSError as exc:
             return fail(f"--log {args.log}: {exc.strerror}")
     try:
-        bridge = MavlinkBridge.open(vehicle, ctx, plans, tlog=tlog)
+        bridge = MavlinkBridge.open(vehicle, ctx, plans, tlog=tlog, messages=messages)
     except OSError as exc:
         if tlog is not None:
             tlog.close()
@@ -178,7 +179,7 @@ def run_command(args: argparse.Namespace) -> int:
     # encodes right after the bridge, on warm caches.
     ports = [bridge]
     if make_zenoh_port is not None:
-        zenoh_port = make_zenoh_port(args, vehicle, sysid, ctx)
+        zenoh_port = make_zenoh_port(args, vehicle, sysid, messages)
         if zenoh_port is not None:
             ports.append(zenoh_port)
 

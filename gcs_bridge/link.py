@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.outbox import Outgoing
-from gcs_bridge.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ
+from gcs_bridge.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache
 from gcs_bridge.tlog import TlogWriter
 
 LOOPBACK = "127.0.0.1"
@@ -267,8 +267,10 @@ class MavlinkBridge:
         plans: list[LinkPlan],
         *,
         tlog: TlogWriter | None = None,
+        messages: MessageCache | None = None,
     ) -> MavlinkBridge:
-        """Bind every planned link (closing those already open if one fails)."""
+        """Bind every planned link (closing those already open if one fails).
+        ``messages``: share encoded messages with the zenoh mirror (see MessageCache)."""
         links: list[UdpLink] = []
         try:
             for plan in plans:
@@ -277,7 +279,7 @@ class MavlinkBridge:
             for link in links:
                 link.close()
             raise
-        node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans})
+        node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages)
         return cls(node, links, tlog=tlog)
 
     # ---- Port ----------------------------------------------------------------

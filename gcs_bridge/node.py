@@ -16,7 +16,7 @@ SET_MESSAGE_INTERVAL on one link leaves the others alone.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -26,7 +26,7 @@ from gcs_bridge.mission import MissionService
 from gcs_bridge.offboard import OffboardService
 from gcs_bridge.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.params import ParamService
-from gcs_bridge.telemetry import CommStats, StreamScheduler, TelemetryContext, encode
+from gcs_bridge.telemetry import CommStats, MessageCache, StreamScheduler, TelemetryContext
 from vehicle.interface import Event, Snapshot
 
 
@@ -67,7 +67,8 @@ class LinkState:
         self.streams = StreamScheduler(rates_hz)
 
     def encode_now(self, name: str) -> mavlink2.MAVLink_message:
-        return encode(name, self._node.vehicle.snapshot(), self._node.context())
+        node = self._node
+        return node.messages.encode(name, node.vehicle.snapshot(), node.comm_stats())
 
 
 # Messages each service consumes; the rest are counted as unhandled.
@@ -86,9 +87,15 @@ class MavlinkNode:
         *,
         param_burst: int = 5,
         param_period_s: float = 0.002,
+        messages: MessageCache | None = None,
     ) -> None:
+        """``messages``: a cache shared with the vehicle's other senders (the zenoh
+        mirror), built on this same ``ctx``; by default the node has its own."""
+        if messages is not None and messages.ctx != ctx:
+            raise ValueError("the shared MessageCache must be built on the node's TelemetryContext")
         self.vehicle = vehicle
         self.ctx = ctx
+        self.messages = MessageCache(ctx) if messages is None else messages
         self.texts = StatusTextEncoder()
         self.links: dict[str, LinkState] = {name: LinkState(self, name, rates) for name, rates in links.items()}
         self.commands = CommandService(vehicle, ctx, self.texts)
@@ -106,9 +113,6 @@ class MavlinkNode:
 
     def comm_stats(self) -> CommStats:
         return CommStats.from_counts(self.counters.errors, self.counters.received)
-
-    def context(self) -> TelemetryContext:
-        return replace(self.ctx, comm=self.comm_stats())
 
     # ---- input ----------------------------------------------------------------
 
@@ -155,13 +159,14 @@ class MavlinkNode:
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
         """Everything due at now_s; all streams from the one snapshot."""
         out: list[Outgoing] = []
-        ctx: TelemetryContext | None = None
+        comm: CommStats | None = None
         for link in self.links.values():
             due = link.streams.due(now_s)
             if due:
-                if ctx is None:
-                    ctx = self.context()
-                out.extend(Outgoing(encode(name, snapshot, ctx), OnLink(link.name)) for name in due)
+                if comm is None:
+                    comm = self.comm_stats()
+                encode = self.messages.encode
+                out.extend(Outgoing(encode(name, snapshot, comm), OnLink(link.name)) for name in due)
         out.extend(self.params.on_timer(now_s))
         out.extend(self.offboard.on_timer(now_s))
         self.counters.sent += len(out)

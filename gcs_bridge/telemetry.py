@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -366,6 +366,44 @@ NAME_BY_MSGID: dict[int, str] = {msgid: name for name, msgid in MSGID_BY_NAME.it
 def encode(name: str, snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_message:
     """Encode one stream by its MAVLink name; KeyError for a message we cannot produce."""
     return ENCODERS[name](snap, ctx)
+
+
+# What an encoder reads besides the snapshot and the vehicle's identity and home:
+# SYS_STATUS carries the comm stats of the MAVLink node that sends it.
+PER_SENDER = frozenset({"SYS_STATUS"})
+
+
+class MessageCache:
+    """The messages of the latest snapshot, encoded once for all who send them.
+
+    The MAVLink links and the zenoh mirror send the same streams at the same
+    instants (the mirror follows the API link's rates), each from the vehicle's
+    one snapshot of that instant. Sharing the encoded message makes "the same
+    numbers on both" hold by construction and saves the second sender a
+    pymavlink constructor per sample (about 10 us on the cold cache of a
+    wake-up). The key is the snapshot's identity: ``Vehicle.snapshot`` returns
+    one frozen object per step, and the cache holds it, so an identity is never
+    reused. Everyone shares this cache's ``ctx``; ``comm`` is the caller's own,
+    and what reads it (``PER_SENDER``) is never cached.
+    """
+
+    __slots__ = ("ctx", "_snap", "_msgs")
+
+    def __init__(self, ctx: TelemetryContext) -> None:
+        self.ctx = ctx
+        self._snap: Snapshot | None = None
+        self._msgs: dict[str, mavlink2.MAVLink_message] = {}
+
+    def encode(self, name: str, snap: Snapshot, comm: CommStats | None = None) -> mavlink2.MAVLink_message:
+        """``encode(name, snap, ctx)`` with this cache's ctx (and ``comm``, if given)."""
+        if snap is not self._snap:
+            self._snap, self._msgs = snap, {}
+        msg = self._msgs.get(name)
+        if msg is None:
+            if name in PER_SENDER:
+                return ENCODERS[name](snap, self.ctx if comm is None else replace(self.ctx, comm=comm))
+            msg = self._msgs[name] = ENCODERS[name](snap, self.ctx)
+        return msg
 
 
 # ---- rates -------------------------------------------------------------------

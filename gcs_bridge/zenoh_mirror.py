@@ -123,13 +123,14 @@ class ZenohMirror:
         options: ZenohOptions,
         sysid: int,
         *,
-        ctx: telemetry.TelemetryContext | None = None,
+        messages: telemetry.MessageCache | None = None,
         rates_hz: Mapping[str, float] | None = None,
         log: Log = _default_log,
     ) -> None:
         self.options = options
         self.sysid = sysid
-        self.ctx = ctx or telemetry.TelemetryContext(sysid=sysid)
+        # share the MAVLink bridge's cache: the messages it sent this instant are encoded already
+        self.messages = messages or telemetry.MessageCache(telemetry.TelemetryContext(sysid=sysid))
         self.base = f"{options.prefix}/{sysid}"
         self._log = log
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -228,6 +229,7 @@ class ZenohMirror:
         # Build every sample first, then put them back to back: zenoh then tends to
         # send the burst in one batch, one write and one wake of its tx thread.
         matching = self._matching
+        encode = self.messages.encode
         ready: list[tuple[str, bytes]] = []
         for key in due:
             if not matching.get(key):
@@ -235,7 +237,7 @@ class ZenohMirror:
                 continue
             stream = STREAMS[key]
             try:
-                ready.append((key, stream.build(telemetry.ENCODERS[stream.message](snap, self.ctx), snap)))
+                ready.append((key, stream.build(encode(stream.message, snap), snap)))
             except Exception as exc:   # a bug in an encoder: never into the loop
                 self._count_error(key, exc)
         if events:
@@ -450,14 +452,15 @@ def make_zenoh_port(
     args: argparse.Namespace,
     vehicle: Any,
     sysid: int,
-    ctx: telemetry.TelemetryContext | None = None,
+    messages: telemetry.MessageCache | None = None,
     *,
     log: Log = _default_log,
 ) -> ZenohMirror | None:
     """The mirror for `mavquad run`'s parsed flags, started; None with --no-zenoh or
     when zenoh cannot start (said once; the vehicle flies on).
 
-    Pass the MAVLink link's TelemetryContext as ``ctx`` so both use the same home.
+    Pass the MAVLink bridge's MessageCache as ``messages``: both then use the same
+    home, and each message of an instant is encoded once.
     """
     try:
         options = options_from_args(args)
@@ -466,7 +469,7 @@ def make_zenoh_port(
         return None
     if options is None:
         return None
-    mirror = ZenohMirror(options, sysid, ctx=ctx, log=log)
+    mirror = ZenohMirror(options, sysid, messages=messages, log=log)
     if not mirror.start(vehicle.snapshot()):
         return None
     return mirror

@@ -105,6 +105,35 @@ def test_every_encoder_packs(make_snapshot):
         assert roundtrip(tm.encode(name, snap, CTX)).get_type() == name
 
 
+
+def test_message_cache_encodes_each_message_once_per_snapshot(make_snapshot):
+    """The bridge and the zenoh mirror share one cache: the second sender of an
+    instant gets the very message the first one sent; SYS_STATUS, which carries
+    each sender's own comm stats, is encoded for every caller."""
+    cache = tm.MessageCache(CTX)
+    snap = make_snapshot(time_s=1.0)
+    first = cache.encode("ATTITUDE", snap)
+    assert cache.encode("ATTITUDE", snap) is first
+    assert cache.encode("GLOBAL_POSITION_INT", snap).lat == tm.encode("GLOBAL_POSITION_INT", snap, CTX).lat
+    later = make_snapshot(time_s=1.02)
+    assert cache.encode("ATTITUDE", later) is not first
+    assert cache.encode("ATTITUDE", later).time_boot_ms == 1020
+    comm = tm.CommStats(errors_comm=7, drop_rate_comm=50)
+    assert cache.encode("SYS_STATUS", later, comm).errors_comm == 7
+    assert cache.encode("SYS_STATUS", later).errors_comm == 0      # not the other caller's figure
+
+
+def test_a_node_refuses_a_cache_built_on_another_context():
+    from gcs_bridge.node import MavlinkNode
+    from vehicle.sim import Vehicle
+
+    other = tm.MessageCache(tm.TelemetryContext(sysid=2))
+    with pytest.raises(ValueError, match="TelemetryContext"):
+        MavlinkNode(Vehicle(), CTX, {"api": tm.ONBOARD_RATES_HZ}, messages=other)
+    shared = tm.MessageCache(CTX)
+    assert MavlinkNode(Vehicle(), CTX, {"api": tm.ONBOARD_RATES_HZ}, messages=shared).messages is shared
+
+
 def count_due(sched, t_end_s, dt_s=0.001):
     counts = Counter()
     for i in range(int(round(t_end_s / dt_s)) + 1):

@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
             print("bench_zenoh: the subscriber process did not connect", file=sys.stderr)
         time.sleep(0.5)        # ... and declares its interest
         us_put = bench_put(mirror._session, "mavquad/1/bench_put")
-        us_encode = bench_encode(mirror.ctx)
+        us_encode = bench_encode(mirror.messages.ctx)
         sent: list = []
         for topic, pub in list(mirror._publishers.items()):
             mirror._publishers[topic] = _TimedPublisher(pub, topic, sent)
