@@ -145,10 +145,11 @@ def bench_setpoint_latency(seconds: float = 5.0) -> dict[str, float]:
 
         def poll(self, v, timeout_s):
             clock_log.append((time.monotonic(), v.steps))
-            bridge.poll(v, timeout_s)
+            arrived = bridge.poll(v, timeout_s)
             sp = v.modes.active_setpoint
             if sp is not None and sp.velocity_mps[0] not in applied:
                 applied[sp.velocity_mps[0]] = v.steps // k + 1      # the next control step uses it
+            return arrived
 
         def close(self):
             bridge.close()

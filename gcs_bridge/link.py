@@ -294,9 +294,11 @@ class MavlinkBridge:
         self._send_events(vehicle)
         self._deliver(self.node.on_timer(now, vehicle.snapshot()))
 
-    def poll(self, vehicle, timeout_s: float) -> None:
-        if self._receive(vehicle, timeout_s):
-            self._send_events(vehicle)
+    def poll(self, vehicle, timeout_s: float) -> bool:
+        if not self._receive(vehicle, timeout_s):
+            return False
+        self._send_events(vehicle)
+        return True
 
     def _send_events(self, vehicle) -> None:
         events, self._event_cursor = vehicle.events_since(self._event_cursor)

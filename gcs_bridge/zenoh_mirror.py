@@ -258,19 +258,20 @@ class ZenohMirror:
         if self.counters["publish_errors"] == 1:
             self._log(f"zenoh: publishing {key} failed ({_first_line(exc)}); counting further failures")
 
-    def poll(self, vehicle: Any, timeout_s: float) -> None:
+    def poll(self, vehicle: Any, timeout_s: float) -> bool:
         if timeout_s <= 0 and self._queue.empty():   # the usual case, several times per wake-up: no exception
-            return
+            return False
         try:
             item = self._queue.get(timeout=timeout_s) if timeout_s > 0 else self._queue.get_nowait()
         except queue.Empty:
-            return
+            return False
         for _ in range(MAX_HANDLED_PER_POLL):
             self._handle(vehicle, item)
             try:
                 item = self._queue.get_nowait()
             except queue.Empty:
-                return
+                break
+        return True
 
     # ---- loop thread: queue items ---------------------------------------------
 

@@ -27,7 +27,7 @@ class ScriptedInputs:
             self.i += 1
 
     def poll(self, vehicle, timeout_s):
-        pass
+        return False
 
     def close(self):
         pass
@@ -100,6 +100,7 @@ class AdvancingPort:
         if not self.stalled and vehicle.time_s >= self.stall_at:
             self.stalled = True
             self.clock.t += self.stall
+        return False
 
     def close(self):
         pass
@@ -145,6 +146,7 @@ class RecordingPort:
     def poll(self, vehicle, timeout_s):
         self.log.append((self.name, "poll", timeout_s))
         self.clock.t += timeout_s
+        return False
 
     def close(self):
         pass
@@ -165,3 +167,45 @@ def test_timers_run_in_port_order_and_only_the_first_port_waits():
     for i, entry in enumerate(log):
         if entry[1] == "poll" and entry[2] > 0:
             assert log[i - 1] == ("mirror", "poll", 0.0)
+
+
+class InputPort:
+    """Input that moves the deadline: a request at ``arrives_s`` (simulated) asks
+    for a timer ``then_s`` later, as SET_MESSAGE_INTERVAL or a setpoint would.
+    Counts how often the runtime asks for the deadline."""
+
+    def __init__(self, clock, arrives_s, then_s):
+        self.clock, self.arrives_s, self.then_s = clock, arrives_s, then_s
+        self.next_s, self.timers, self.asked = None, [], 0
+
+    def deadline(self):
+        self.asked += 1
+        return self.next_s
+
+    def on_timer(self, vehicle):
+        self.timers.append(vehicle.steps)
+        self.next_s = None
+
+    def poll(self, vehicle, timeout_s):
+        self.clock.t += timeout_s
+        if self.arrives_s is not None and vehicle.time_s >= self.arrives_s:
+            self.arrives_s, self.seen_s = None, vehicle.time_s
+            self.next_s = self.seen_s + self.then_s
+            return True
+        return False
+
+    def close(self):
+        pass
+
+
+def test_input_that_moves_a_deadline_is_seen_and_quiet_polls_ask_nothing():
+    clock = FakeClock()
+    v = Vehicle()
+    port = InputPort(clock, arrives_s=0.3005, then_s=0.05)
+    Runtime(v, [port], speed=1.0, duration_s=1.0, clock=clock).run()
+    (step,) = port.timers
+    assert 0.3005 <= port.seen_s < 0.3005 + v.dt_s * v.steps_per_control   # polled at each control step
+    assert step * v.dt_s == pytest.approx(port.seen_s + 0.05)              # the new deadline, to the step
+    # the runtime re-reads deadlines after timers and input, not after every poll:
+    # a second wakes it 50 times (MAX_WAKE_S) and it polls at every control step
+    assert port.asked <= 10

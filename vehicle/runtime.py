@@ -42,8 +42,9 @@ class Port(Protocol):
     def on_timer(self, vehicle: Vehicle) -> None:
         """Called once vehicle.time_s >= deadline(): send what is due."""
 
-    def poll(self, vehicle: Vehicle, timeout_s: float) -> None:
-        """Wait at most timeout_s of wall time for input; handle what arrived."""
+    def poll(self, vehicle: Vehicle, timeout_s: float) -> bool:
+        """Wait at most timeout_s of wall time for input; handle what arrived.
+        True if anything did (only then may the port's deadline have moved)."""
 
     def close(self) -> None:
         """Release sockets and sessions."""
@@ -112,6 +113,8 @@ class Runtime:
         stalls = 0
         max_lag = 0.0
         self._run_timers()
+        # deadlines move only when timers run or input arrives: ask again only then
+        next_deadline = self._next_deadline()
         while not self._stop and (end_step is None or v.steps < end_step):
             if self.speed is None:
                 target = v.steps + max(1, round(FREE_RUN_POLL_S / dt))
@@ -130,8 +133,6 @@ class Runtime:
             if end_step is not None:
                 target = min(target, end_step)
             k = v.steps_per_control
-            # deadlines move only when timers run or input arrives: ask once per change
-            next_deadline = self._next_deadline()
             while v.steps < target:
                 v.step()
                 if v.time_s + 1e-12 >= next_deadline:
@@ -140,9 +141,11 @@ class Runtime:
                 if v.steps % k == 0 and v.steps < target:
                     # catching up: look at the sockets before each further
                     # control step, so input is not held back by the backlog
+                    arrived = False
                     for p in self.ports:
-                        p.poll(v, 0.0)
-                    next_deadline = self._next_deadline()
+                        arrived = p.poll(v, 0.0) or arrived
+                    if arrived:
+                        next_deadline = self._next_deadline()
             if self._stop or (end_step is not None and v.steps >= end_step):
                 break
             if self.speed is None:
@@ -154,17 +157,19 @@ class Runtime:
                 # present, and the next control step uses it. Fewer wake-ups
                 # cost less CPU (each one runs on a cold cache).
                 wake_step = v.steps + max(1, round(MAX_WAKE_S * self.speed / dt))
-                dl = self._next_deadline()
-                if dl != float("inf"):
-                    wake_step = max(v.steps + 1, min(wake_step, math.ceil(dl / dt - 1e-6)))
+                if next_deadline != float("inf"):
+                    wake_step = max(v.steps + 1, min(wake_step, math.ceil(next_deadline / dt - 1e-6)))
                 next_wall = anchor_wall + (wake_step - anchor_step) * dt / self.speed
                 timeout = max(0.0, next_wall - self.clock())
             # only the first port may block; the others are drained without waiting before it
+            arrived = False
             for p in self.ports[1:]:
-                p.poll(v, 0.0)
+                arrived = p.poll(v, 0.0) or arrived
             if self.ports:
-                self.ports[0].poll(v, timeout)
+                arrived = self.ports[0].poll(v, timeout) or arrived
             elif timeout > 0.0:
                 time.sleep(timeout)
+            if arrived:
+                next_deadline = self._next_deadline()
         wall = self.clock() - wall0
         return RuntimeStats(v.time_s - step0 * dt, wall, time.process_time() - cpu0, v.steps - step0, stalls, max_lag)
