@@ -226,8 +226,9 @@ class ZenohMirror:
         events, self._event_cursor = vehicle.events_since(self._event_cursor)
         if not (due or events) or not self._publishers:
             return
-        # Build every sample first, then put them back to back: zenoh then tends to
-        # send the burst in one batch, one write and one wake of its tx thread.
+        # Build every sample first, then put them back to back, so that zenoh
+        # batches most of a burst (measured: its tx thread wakes about twice per
+        # burst of 3 or 4 samples, not once per sample).
         matching = self._matching
         encode = self.messages.encode
         ready: list[tuple[str, bytes]] = []
@@ -246,12 +247,14 @@ class ZenohMirror:
             else:
                 self.counters["unsubscribed"] += len(events)
         publishers = self._publishers
+        published = 0
         for key, data in ready:
             try:
                 publishers[key].put(data)
-                self.counters["published"] += 1
+                published += 1
             except Exception as exc:   # a closed session: never into the loop
                 self._count_error(key, exc)
+        self.counters["published"] += published
 
     def _count_error(self, key: str, exc: Exception) -> None:
         self.counters["publish_errors"] += 1
