@@ -401,8 +401,8 @@ class MessageCache:
         msg = self._msgs.get(name)
         if msg is None:
             if name in PER_SENDER:
-                return ENCODERS[name](snap, self.ctx if comm is None else replace(self.ctx, comm=comm))
-            msg = self._msgs[name] = ENCODERS[name](snap, self.ctx)
+                return encode(name, snap, self.ctx if comm is None else replace(self.ctx, comm=comm))
+            msg = self._msgs[name] = encode(name, snap, self.ctx)
         return msg
 
 

@@ -158,8 +158,7 @@ def message_payload(msg: Any, time_boot_ms: int) -> Payload:
 
 def message_json(msg: Any, time_boot_ms: int) -> bytes:
     """``dumps(message_payload(msg, time_boot_ms))``, by the template when it can."""
-    plan = _PLANS.get(type(msg)) or _plan(type(msg))    # (one call fewer per sample)
-    text = plan.json(msg, time_boot_ms)
+    text = _plan(type(msg)).json(msg, time_boot_ms)
     return dumps(message_payload(msg, time_boot_ms)) if text is None else text
 
 

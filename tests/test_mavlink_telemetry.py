@@ -105,7 +105,6 @@ def test_every_encoder_packs(make_snapshot):
         assert roundtrip(tm.encode(name, snap, CTX)).get_type() == name
 
 
-
 def test_message_cache_encodes_each_message_once_per_snapshot(make_snapshot):
     """The bridge and the zenoh mirror share one cache: the second sender of an
     instant gets the very message the first one sent; SYS_STATUS, which carries
