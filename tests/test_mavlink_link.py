@@ -8,7 +8,7 @@ import socket
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.link import LinkPlan, UdpLink, default_link_plans, parse_udp_url
+from gcs_bridge.mavlink.link import LinkPlan, UdpLink, default_link_plans, parse_udp_url
 
 
 def frame(msg) -> bytes:

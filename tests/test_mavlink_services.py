@@ -10,9 +10,9 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.node import MavlinkNode, OnLink, Peer
-from gcs_bridge.outbox import EVERYONE, RateLimitedNotice, StatusTextEncoder
-from gcs_bridge.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, TelemetryContext
+from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
+from gcs_bridge.mavlink.outbox import EVERYONE, RateLimitedNotice, StatusTextEncoder
+from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, TelemetryContext
 from vehicle.interface import (
     Arm,
     CommandResult,

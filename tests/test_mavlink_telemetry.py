@@ -8,7 +8,7 @@ from collections import Counter
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge import telemetry as tm
+from gcs_bridge.mavlink import telemetry as tm
 from vehicle.interface import FlightMode, LandedState
 
 CTX = tm.TelemetryContext(sysid=1, home_lat_deg=47.397742, home_lon_deg=8.545594, home_alt_m=488.0)
@@ -123,7 +123,7 @@ def test_message_cache_encodes_each_message_once_per_snapshot(make_snapshot):
 
 
 def test_a_node_refuses_a_cache_built_on_another_context():
-    from gcs_bridge.node import MavlinkNode
+    from gcs_bridge.mavlink.node import MavlinkNode
     from vehicle.sim import Vehicle
 
     other = tm.MessageCache(tm.TelemetryContext(sysid=2))

@@ -10,11 +10,11 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge import telemetry
-from gcs_bridge.zenoh_commands import ParsedCommand, Rejection, parse_command, request_id_of
-from gcs_bridge.zenoh_mirror import STREAMS, zenoh_rates_hz
-from gcs_bridge.zenoh_payloads import dumps, event_payload, message_json, message_payload, status_payload
-from gcs_bridge.zenoh_session import ZenohOptions, ZenohOptionsError, options_from_args
+from gcs_bridge.mavlink import telemetry
+from gcs_bridge.zenoh.commands import ParsedCommand, Rejection, parse_command, request_id_of
+from gcs_bridge.zenoh.mirror import STREAMS, zenoh_rates_hz
+from gcs_bridge.zenoh.payloads import dumps, event_payload, message_json, message_payload, status_payload
+from gcs_bridge.zenoh.session import ZenohOptions, ZenohOptionsError, options_from_args
 from vehicle.interface import (
     Arm,
     Disarm,
@@ -236,7 +236,7 @@ def test_bad_prefixes_are_refused(prefix):
 
 
 def test_multicast_scouting_is_off_in_every_config():
-    from gcs_bridge.zenoh_session import session_config
+    from gcs_bridge.zenoh.session import session_config
 
     for opts in (ZenohOptions(listen=("tcp/127.0.0.1:1",)), ZenohOptions(mode="client", connect=("tcp/127.0.0.1:1",))):
         assert json.loads(session_config(opts).get_json("scouting/multicast/enabled")) is False

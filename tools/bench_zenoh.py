@@ -101,8 +101,8 @@ def bench_put(session, key: str, n: int = 20000) -> float:
 
 def bench_encode(ctx, n: int = 5000) -> float:
     """The mirror's per-sample work before put for ATTITUDE (encoder + payload + JSON), in us."""
-    from gcs_bridge import telemetry
-    from gcs_bridge.zenoh_mirror import STREAMS
+    from gcs_bridge.mavlink import telemetry
+    from gcs_bridge.zenoh.mirror import STREAMS
     from vehicle.sim import Vehicle
 
     v = Vehicle()
@@ -139,7 +139,7 @@ def measure(configs: list[str], seconds: float, spawn_ctx) -> tuple[dict[str, di
     """`mavquad run` at x1 for each configuration at once: per configuration and
     thread, % of one core over ``seconds`` after a warm-up; and the samples/s
     the follower of every key received (0 if it was not among them)."""
-    from gcs_bridge.bench_runtime import cpu_by_thread, start_vehicle, stop_process
+    from gcs_bridge.cli.bench_runtime import cpu_by_thread, start_vehicle, stop_process
 
     procs = {}
     sub = None
@@ -249,8 +249,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from importlib.metadata import version
 
-    from gcs_bridge.zenoh_mirror import ZenohMirror, zenoh_rates_hz
-    from gcs_bridge.zenoh_session import ZenohOptions
+    from gcs_bridge.zenoh.mirror import ZenohMirror, zenoh_rates_hz
+    from gcs_bridge.zenoh.session import ZenohOptions
 
     mirror = ZenohMirror(ZenohOptions(listen=(endpoint,)), 1, log=lambda t: None)
     try:

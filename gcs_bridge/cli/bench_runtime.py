@@ -77,7 +77,7 @@ def bench_cpu_and_drift(seconds: float) -> dict[str, float]:
 def start_vehicle(cmd: list[str], cwd: str | None = None) -> subprocess.Popen:
     """Start `mavquad run` (cmd should bound it with --duration); return once it
     prints its ready line, or after 30 s."""
-    from gcs_bridge.cli_run import READY_PREFIX
+    from gcs_bridge.cli.run import READY_PREFIX
 
     proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
@@ -123,8 +123,8 @@ def _stat_cpu_s(path: str) -> float:
 
 
 def bench_setpoint_latency(seconds: float = 5.0) -> dict[str, float]:
-    from gcs_bridge.link import MavlinkBridge, default_link_plans
-    from gcs_bridge.telemetry import TelemetryContext
+    from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
+    from gcs_bridge.mavlink.telemetry import TelemetryContext
     from vehicle.runtime import Runtime
     from vehicle.sim import Vehicle
 

@@ -18,7 +18,7 @@ cmd/<name>               commands in (put, or get with a payload), see zenoh_com
 cmd/ack                  one ack per command
 =======================  ======================================================
 
-Telemetry payloads are built from the same encoder (``gcs_bridge.telemetry``)
+Telemetry payloads are built from the same encoder (``gcs_bridge.mavlink.telemetry``)
 as the MAVLink messages, on a StreamScheduler with the API link's rates, so a
 zenoh sample and the MAVLink message with the same ``time_boot_ms`` carry the
 same numbers.
@@ -50,9 +50,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from gcs_bridge import telemetry
-from gcs_bridge.zenoh_commands import ParsedCommand, Rejection, parse_command, request_id_of
-from gcs_bridge.zenoh_payloads import (
+from gcs_bridge.mavlink import telemetry
+from gcs_bridge.zenoh.commands import ParsedCommand, Rejection, parse_command, request_id_of
+from gcs_bridge.zenoh.payloads import (
     PayloadBuilder,
     dumps,
     event_payload,
@@ -61,7 +61,7 @@ from gcs_bridge.zenoh_payloads import (
     plain_json,
     status_payload,
 )
-from gcs_bridge.zenoh_session import (
+from gcs_bridge.zenoh.session import (
     ZenohOptions,
     ZenohOptionsError,
     add_zenoh_arguments,

@@ -13,7 +13,6 @@ import math
 import signal
 import sys
 
-from gcs_bridge.commands_cli import register
 
 READY_PREFIX = "mavquad ready:"
 
@@ -59,7 +58,7 @@ def _positive(text: str) -> float:
 
 
 def _udp_out(text: str):
-    from gcs_bridge.link import parse_udp_url
+    from gcs_bridge.mavlink.link import parse_udp_url
 
     try:
         return parse_udp_url(text)
@@ -67,18 +66,9 @@ def _udp_out(text: str):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-try:  # the zenoh mirror's flags and Port; `run` works without them
-    from gcs_bridge.zenoh_mirror import add_zenoh_arguments, make_zenoh_port
-except ModuleNotFoundError as exc:  # pragma: no cover - only while the module is absent
-    if exc.name not in ("gcs_bridge.zenoh_mirror", "zenoh"):
-        raise
-    add_zenoh_arguments = None
-    make_zenoh_port = None
-
-
-@register
-def _register(sub: argparse._SubParsersAction) -> None:
-    from gcs_bridge.telemetry import DEFAULT_HOME
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from gcs_bridge.mavlink.telemetry import DEFAULT_HOME
+    from gcs_bridge.zenoh.session import add_zenoh_arguments
 
     p = sub.add_parser("run", help="fly the virtual quadrotor: MAVLink on UDP (PX4 SITL ports), zenoh mirror")
     p.add_argument("--instance", type=int, default=0, metavar="N",
@@ -97,13 +87,12 @@ def _register(sub: argparse._SubParsersAction) -> None:
                    help="set a parameter at start (repeatable)")
     p.add_argument("--airframe", default=None, metavar="FILE", help="airframe TOML file (default: the paper's Table 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed (wind gusts)")
-    if add_zenoh_arguments is not None:
-        add_zenoh_arguments(p)
+    add_zenoh_arguments(p)
     p.set_defaults(func=run_command)
 
 
 def _banner(args, sysid: int, plans, speed: float | None) -> list[str]:
-    from gcs_bridge.link import API_BIND_PORT, API_DESTINATION_PORT, GCS_BIND_PORT, GCS_DESTINATION_PORT
+    from gcs_bridge.mavlink.link import API_BIND_PORT, API_DESTINATION_PORT, GCS_BIND_PORT, GCS_DESTINATION_PORT
 
     n = args.instance
     lat, lon, alt = args.home
@@ -131,9 +120,10 @@ def _banner(args, sysid: int, plans, speed: float | None) -> list[str]:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from gcs_bridge.link import MavlinkBridge, default_link_plans
-    from gcs_bridge.telemetry import MessageCache, TelemetryContext
-    from gcs_bridge.tlog import TlogWriter
+    from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
+    from gcs_bridge.mavlink.telemetry import MessageCache, TelemetryContext
+    from gcs_bridge.mavlink.tlog import TlogWriter
+    from gcs_bridge.zenoh.mirror import make_zenoh_port
     from vehicle.airframe import DEFAULT_AIRFRAME, AirframeError, load_airframe
     from vehicle.params import ParameterError, ParameterStore
     from vehicle.runtime import Runtime
@@ -178,10 +168,9 @@ def run_command(args: argparse.Namespace) -> int:
     # (the bridge's sockets), and runs timers in this order, so the zenoh mirror
     # encodes right after the bridge, on warm caches.
     ports = [bridge]
-    if make_zenoh_port is not None:
-        zenoh_port = make_zenoh_port(args, vehicle, sysid, messages)
-        if zenoh_port is not None:
-            ports.append(zenoh_port)
+    zenoh_port = make_zenoh_port(args, vehicle, sysid, messages)
+    if zenoh_port is not None:
+        ports.append(zenoh_port)
 
     # show the real bound ports (--out links bind an ephemeral one)
     plans = [dataclasses.replace(p, bind=bridge.links[p.name].bound) for p in plans]

@@ -14,7 +14,7 @@ prefixes and unknown message ids are counted too (SYS_STATUS errors_comm /
 drop_rate_comm); nothing a peer sends raises.
 
 :class:`MavlinkBridge` is the runtime's Port: it waits on the links' sockets in
-``poll``, feeds what arrives to the sans-I/O :class:`~gcs_bridge.node.MavlinkNode`
+``poll``, feeds what arrives to the sans-I/O :class:`~gcs_bridge.mavlink.node.MavlinkNode`
 with the simulated time, and delivers the answers; ``on_timer`` sends the due
 streams and the vehicle's events.
 """
@@ -30,10 +30,10 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.node import MavlinkNode, OnLink, Peer
-from gcs_bridge.outbox import Outgoing
-from gcs_bridge.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache
-from gcs_bridge.tlog import TlogWriter
+from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
+from gcs_bridge.mavlink.outbox import Outgoing
+from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache
+from gcs_bridge.mavlink.tlog import TlogWriter
 
 LOOPBACK = "127.0.0.1"
 GCS_BIND_PORT = 18570        # + instance

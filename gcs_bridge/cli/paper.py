@@ -1,18 +1,14 @@
-"""`mavquad paper` and `mavquad bench`: offline jobs, no network."""
+"""`mavquad paper`: rerun the paper's simulation offline (no network); CSV and PNG."""
 
 from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from pathlib import Path
 
-from gcs_bridge.commands_cli import register
 
-
-@register
-def _paper(sub: argparse._SubParsersAction) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("paper", help="rerun the paper's simulation (Figs. 3-5) offline; write CSV and PNG")
     p.add_argument("--out", type=Path, default=Path("out"), help="directory for paper.csv and paper.png (default: out)")
     p.add_argument("--model", choices=["full", "reduced"], default="full",
@@ -61,37 +57,3 @@ def run_paper_command(args: argparse.Namespace) -> int:
     return 0
 
 
-@register
-def _bench(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="measure the cost of a physics step and a controller step")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    p.add_argument("--runtime", action="store_true",
-                   help="also run the real-time loop with MAVLink: CPU share, pacing drift, setpoint latency")
-    p.add_argument("--runtime-seconds", type=float, default=20.0, help="wall seconds for --runtime (default 20)")
-    p.set_defaults(func=run_bench_command)
-
-
-def run_bench_command(args: argparse.Namespace) -> int:
-    from vehicle.bench import bench_core
-
-    result = bench_core()
-    if args.runtime:
-        from gcs_bridge.bench_runtime import bench_runtime
-
-        result.update(bench_runtime(args.runtime_seconds))
-    if args.json:
-        print(json.dumps(result))
-        return 0
-    print(f"physics step (full plant, motors, RK4 @ {result['physics_rate_hz']:.0f} Hz): {result['physics_step_us']:.1f} us median")
-    print(f"controller step (@ {result['control_rate_hz']:.0f} Hz):                  {result['control_step_us']:.1f} us median")
-    print(f"full step at default rates (physics + controller amortized): {result['full_step_us']:.1f} us")
-    print(f"vehicle step (modes + controller + plant, measured):         {result['vehicle_step_us']:.1f} us")
-    print(f"real-time factor (free-running, one vehicle):                {result['realtime_factor']:.1f}x")
-    for key, label in (("runtime_cpu_percent", "CPU of one core at 1x with MAVLink (%)"),
-                       ("telemetry_messages", "telemetry messages received by the client"),
-                       ("setpoints_applied_next_step_percent", "setpoints applied by the next control step (%)"),
-                       ("pacing_drift_ms", "pacing drift over the run (ms)"),
-                       ("setpoint_latency_control_steps", "setpoint applied after (control steps, max)")):
-        if key in result:
-            print(f"{label}: {result[key]:.3f}")
-    return 0

@@ -19,14 +19,12 @@ import sys
 import threading
 import time
 
-from gcs_bridge.commands_cli import register
-from gcs_bridge.zenoh_session import ROUTER_DEFAULT_ENDPOINT, ZenohOptions, ZenohOptionsError
+from gcs_bridge.zenoh.session import ROUTER_DEFAULT_ENDPOINT, ZenohOptions, ZenohOptionsError
 
 TICK_S = 0.2   # how often the main thread wakes to print connection changes
 
 
-@register
-def _register(sub: argparse._SubParsersAction) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "router",
         help="run a zenoh router (vehicles and tools in client mode meet here)",
@@ -45,7 +43,7 @@ def _register(sub: argparse._SubParsersAction) -> None:
 def run_router(args: argparse.Namespace) -> int:
     import zenoh
 
-    from gcs_bridge.zenoh_session import session_config
+    from gcs_bridge.zenoh.session import session_config
 
     try:
         options = ZenohOptions(mode="router", listen=tuple(args.listen or (ROUTER_DEFAULT_ENDPOINT,)),

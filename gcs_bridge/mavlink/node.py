@@ -20,13 +20,13 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.commands import CommandService
-from gcs_bridge.ftp import FtpService
-from gcs_bridge.mission import MissionService
-from gcs_bridge.offboard import OffboardService
-from gcs_bridge.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
-from gcs_bridge.params import ParamService
-from gcs_bridge.telemetry import CommStats, MessageCache, StreamScheduler, TelemetryContext
+from gcs_bridge.mavlink.commands import CommandService
+from gcs_bridge.mavlink.ftp import FtpService
+from gcs_bridge.mavlink.mission import MissionService
+from gcs_bridge.mavlink.offboard import OffboardService
+from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
+from gcs_bridge.mavlink.params import ParamService
+from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, StreamScheduler, TelemetryContext
 from vehicle.interface import Event, Snapshot
 
 

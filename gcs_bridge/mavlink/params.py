@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI, addressed_to_us
-from gcs_bridge.telemetry import TelemetryContext
+from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI, addressed_to_us
+from gcs_bridge.mavlink.telemetry import TelemetryContext
 from vehicle.interface import Severity
 from vehicle.params import ParamDef, ParameterError
 

@@ -2,7 +2,7 @@
 links send, and the full-snapshot status document (pure functions, no session).
 
 Telemetry payloads are ``msg.to_dict()`` of the message that
-``gcs_bridge.telemetry`` encodes for the same instant, minus ``mavpackettype``,
+``gcs_bridge.mavlink.telemetry`` encodes for the same instant, minus ``mavpackettype``,
 plus ``time_boot_ms`` where the message has no such field. MAVLink carries
 ``float`` fields as float32, so the mirror rounds those fields to float32 too:
 a zenoh subscriber then reads exactly the numbers a pymavlink receiver decodes,

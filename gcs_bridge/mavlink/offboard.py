@@ -36,8 +36,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.outbox import Outgoing, RateLimitedNotice, StatusTextEncoder, VehicleAPI
-from gcs_bridge.telemetry import TelemetryContext, ned_from_lat_lon
+from gcs_bridge.mavlink.outbox import Outgoing, RateLimitedNotice, StatusTextEncoder, VehicleAPI
+from gcs_bridge.mavlink.telemetry import TelemetryContext, ned_from_lat_lon
 from vehicle.interface import Result, Setpoint, SetpointCommand, SetpointFrame, Severity
 
 IGNORE_X = mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.outbox import Outgoing, addressed_to_us
-from gcs_bridge.telemetry import TelemetryContext
+from gcs_bridge.mavlink.outbox import Outgoing, addressed_to_us
+from gcs_bridge.mavlink.telemetry import TelemetryContext
 
 MISSION_TYPES = {
     mavlink2.MAV_MISSION_TYPE_MISSION,

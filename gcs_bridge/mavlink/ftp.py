@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.outbox import Outgoing
-from gcs_bridge.telemetry import TelemetryContext
+from gcs_bridge.mavlink.outbox import Outgoing
+from gcs_bridge.mavlink.telemetry import TelemetryContext
 
 PAYLOAD_LEN = 251
 HEADER = struct.Struct("<HBBBBBBI")   # 12 bytes

@@ -32,8 +32,8 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI, addressed_to_us
-from gcs_bridge.telemetry import ENCODERS, NAME_BY_MSGID, StreamScheduler, TelemetryContext
+from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI, addressed_to_us
+from gcs_bridge.mavlink.telemetry import ENCODERS, NAME_BY_MSGID, StreamScheduler, TelemetryContext
 from vehicle.interface import (
     Arm,
     Command,
