@@ -120,6 +120,7 @@ def test_exact_linearization_on_the_reduced_model(poles):
 
 def test_sampled_controller_error_is_of_the_order_of_the_sampling(capsys):
     """Controller at 250 Hz with zero-order hold: not exact, but close; the figure is reported."""
+    from vehicle.dynamics import ReducedInputs
     from vehicle.plant import ReducedPlant
 
     gains = Gains.from_params(ParameterStore().values())
@@ -131,9 +132,9 @@ def test_sampled_controller_error_is_of_the_order_of_the_sampling(capsys):
     for k in range(5000):
         if k % 4 == 0:
             out = ctrl.step(plant.estimate(), ref, gains)
-            plant.set_inputs(out.u1_n, out.u2_n, out.u3_n, out.u4_nm)
-        plant.step()
-        worst = max(worst, abs(plant.state[6] - _analytic(0.5, 0.5, -8.0, -8.0, (k + 1) * 1e-3)))
+            inputs = ReducedInputs(out.u1_n, out.u2_n, out.u3_n, out.u4_nm)
+        plant.step(inputs)
+        worst = max(worst, abs(plant.estimate().roll - _analytic(0.5, 0.5, -8.0, -8.0, (k + 1) * 1e-3)))
     with capsys.disabled():
         print(f"\n  sampled (250 Hz, ZOH) roll error vs the designed response: {worst:.2e} rad")
     assert 1e-9 < worst < 2e-2       # not exact (sampling), but of the order of h * rate

@@ -9,7 +9,7 @@ import pytest
 
 from vehicle.airframe import DEFAULT_AIRFRAME as AF
 from vehicle.dynamics import (
-    ARRAY, PlantInputs, PlantParams, PlantState, ground_contact, hover_state, normalize_quaternion,
+    ARRAY, PlantIndex, PlantInputs, PlantParams, PlantState, ground_contact, hover_state, normalize_quaternion,
     plant_derivative, quaternion_from_euler, rk4_step,
 )
 from vehicle.sim import Vehicle
@@ -60,7 +60,7 @@ def test_quaternion_norm_stays_one_while_flying():
     worst = 0.0
     for _ in range(5000):
         v.step()
-        qw, qx, qy, qz = v.plant.state[6:10]
+        qw, qx, qy, qz = v.plant.state[PlantIndex.QUATERNION]
         worst = max(worst, abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0))
     assert worst < 1e-12
 
@@ -70,7 +70,7 @@ def test_disarmed_vehicle_rests_on_the_ground_for_a_minute():
     zs = []
     for _ in range(60):
         v.run_for(1.0)
-        zs.append(v.plant.state[2])
+        zs.append(v.plant.state[PlantIndex.Z])
     assert zs == [0.0] * 60
     assert v.snapshot().velocity_ned_mps == (0.0, 0.0, 0.0)
 

@@ -246,11 +246,11 @@ def test_rtl_from_above_the_return_altitude_keeps_its_altitude():
 
 def test_motors_feel_the_battery_voltage():
     v = airborne(4.0)
-    full = v.plant.supply_voltage_v
+    full = v.supply_voltage_v
     v._consumed_mah = 0.9 * v.airframe.capacity_mah    # a nearly empty pack (test hook into the model)
     v.run_for(0.1)
-    assert v.plant.supply_voltage_v < full
-    assert max(v.plant.voltages) <= v.plant.supply_voltage_v
+    assert v.supply_voltage_v < full
+    assert max(v.plant.voltages) <= v.supply_voltage_v
     assert v.snapshot().battery.remaining == pytest.approx(0.1, abs=0.01)
 
 

@@ -9,7 +9,7 @@ from vehicle.airframe import DEFAULT_AIRFRAME as AF
 from vehicle.control import Controller, Gains, Reference
 from vehicle.interface import Arm, FlightMode, SetMode, Setpoint, SetpointCommand, Takeoff
 from vehicle.params import ParameterStore
-from vehicle.plant import FullPlant
+from vehicle.plant import FullPlant, esc_inputs
 from vehicle.sim import Vehicle
 
 
@@ -97,10 +97,10 @@ def test_absurd_velocity_demand_keeps_tilt_and_motors_in_range():
     for k in range(10_000):
         if k % 4 == 0:
             out = ctrl.step(plant.estimate(), ref, gains)
-            plant.set_rotor_speed_commands(out.rotor_speed_cmd_radps)
+            inputs = esc_inputs(AF, out.rotor_speed_cmd_radps)
             assert abs(out.roll_d) <= pv.tilt_max_rad + 1e-12
             assert abs(out.pitch_d) <= pv.tilt_max_rad + 1e-12
-        plant.step()
+        plant.step(inputs)
         est = plant.estimate()
         assert all(math.isfinite(x) for x in plant.state)
         assert math.acos(min(1.0, math.cos(est.roll) * math.cos(est.pitch))) <= pv.tilt_max_rad + 0.01

@@ -15,6 +15,8 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from vehicle.motor import steady_speed_radps, steady_voltage_v
+
 DEFAULT_AIRFRAME_PATH = Path(__file__).with_name("airframes") / "paper_table1.toml"
 
 
@@ -67,11 +69,7 @@ class Airframe:
     @property
     def voltage_limited_speed_radps(self) -> float:
         """Steady propeller speed at full voltage (Eq. 16 with omega_dot = 0)."""
-        a, b, c = self.motor_coefficients
-        v = self.voltage_max_v
-        # 0 = -a w - b w^2 + c V, positive root; w is motor-shaft speed
-        w_motor = (-a + math.sqrt(a * a + 4.0 * b * c * v)) / (2.0 * b)
-        return w_motor / self.gear_ratio
+        return steady_speed_radps(self.voltage_max_v, *self.motor_coefficients) / self.gear_ratio
 
     @property
     def motor_coefficients(self) -> tuple[float, float, float]:
@@ -103,9 +101,7 @@ class Airframe:
 
     def motor_voltage_for_speed(self, rotor_speed_radps: float) -> float:
         """Steady-state armature voltage that holds a propeller speed (Eq. 16 = 0)."""
-        a, b, c = self.motor_coefficients
-        w_motor = rotor_speed_radps * self.gear_ratio
-        return (a * w_motor + b * w_motor * w_motor) / c
+        return steady_voltage_v(rotor_speed_radps * self.gear_ratio, *self.motor_coefficients)
 
 
 # TOML table -> field names; a TOML key that differs from the field is mapped.

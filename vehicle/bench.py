@@ -31,7 +31,7 @@ def bench_core(n: int = 2000, repeats: int = 15) -> dict[str, float]:
     v.submit(Takeoff(altitude_m=5.0))
     v.run_for(8.0)                        # airborne, steady: a representative state
     plant = v.plant
-    physics_us = _median_us(plant.step, n, repeats)
+    physics_us = _median_us(lambda: plant.step(plant.inputs), n, repeats)
     ctrl = Controller(v.airframe)
     gains = Gains.from_params(ParameterStore().values())
     est = plant.estimate()

@@ -8,6 +8,10 @@ double integrators (Eq. 34) -> mixer (inverse of the input map, saturation
 with thrust and roll/pitch ahead of yaw) -> ESC (propeller speed -> voltage).
 
 Sign conventions (DESIGN.md): NED world, FRD body, thrust along -z_body.
+
+Every law takes ``ns`` (:mod:`vehicle.mathns`): the same functions step one
+vehicle on floats and a swarm on numpy arrays (one element per vehicle). Value
+branches are selects, and a reference's "no target" is NaN, never None.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ from dataclasses import dataclass
 
 from vehicle.airframe import Airframe
 from vehicle.dynamics import euler_rates_from_body_rates
+from vehicle.mathns import SCALAR
+from vehicle.motor import steady_voltage_v
 from vehicle.params import ParamValues
 
 
@@ -77,7 +83,7 @@ def linearizing_torques(law: RotationalLaw, roll: float, pitch: float,
                         p: float, q: float, r: float,
                         droll: float, dpitch: float, dyaw: float,
                         w1: float, w2: float, w3: float,
-                        euler_kinematics: bool = True) -> tuple[float, float, float]:
+                        euler_kinematics: bool = True, ns=SCALAR) -> tuple[float, float, float]:
     """(u2, u3, u4) of Eq. 33 making the Euler angles obey (roll, pitch, yaw)'' = w.
 
     With ``euler_kinematics=False`` (the paper's reduced model, where p, q, r
@@ -87,8 +93,8 @@ def linearizing_torques(law: RotationalLaw, roll: float, pitch: float,
     omega_dot_d = W^-1 w + d/dt(W^-1) euler_dot. At hover W = I and the two agree.
     """
     if euler_kinematics:
-        sr, cr = math.sin(roll), math.cos(roll)
-        sp, cp = math.sin(pitch), math.cos(pitch)
+        sr, cr = ns.sin(roll), ns.cos(roll)
+        sp, cp = ns.sin(pitch), ns.cos(pitch)
         pd = w1 - cp * dpitch * dyaw - sp * w3
         qd = (-sr * droll * dpitch + cr * w2 + cr * droll * cp * dyaw
               - sr * sp * dpitch * dyaw + sr * cp * w3)
@@ -107,17 +113,16 @@ def linearizing_torques(law: RotationalLaw, roll: float, pitch: float,
 
 
 def altitude_thrust(z: float, vz: float, z_ref: float, vz_ref: float, roll: float, pitch: float,
-                    kp: float, kd: float, mass: float, gravity: float, thrust_max: float) -> float:
+                    kp: float, kd: float, mass: float, gravity: float, thrust_max: float, ns=SCALAR) -> float:
     """u1 of Eq. 23 with the PD of Eq. 24, z down (NED), saturated to [0, thrust_max].
 
     v = Kd (z' - z'_ref) + Kp (z - z_ref); u1 = (m g + v) / (cos roll cos pitch), so
     z'' = g - cos roll cos pitch u1 / m = -v / m. With z'_ref = 0 this is Eq. 24.
     """
     v = kd * (vz - vz_ref) + kp * (z - z_ref)
-    tilt = math.cos(roll) * math.cos(pitch)
-    tilt = tilt if tilt > 0.2 else 0.2          # Eq. 23 needs cos roll cos pitch != 0
+    tilt = ns.maximum(ns.cos(roll) * ns.cos(pitch), 0.2)     # Eq. 23 needs cos roll cos pitch != 0
     u1 = (mass * gravity + v) / tilt
-    return 0.0 if u1 < 0.0 else (thrust_max if u1 > thrust_max else u1)
+    return ns.clip(u1, 0.0, thrust_max)
 
 
 # ---- Eqs. 25-28: velocity error -> desired roll/pitch --------------------------
@@ -125,7 +130,7 @@ def altitude_thrust(z: float, vz: float, z_ref: float, vz_ref: float, roll: floa
 
 def attitude_from_velocity_error(vx: float, vy: float, vx_ref: float, vy_ref: float, yaw: float,
                                  u1: float, k1: float, k2: float, mass: float, gravity: float,
-                                 tilt_max: float) -> tuple[float, float]:
+                                 tilt_max: float, ns=SCALAR) -> tuple[float, float]:
     """(roll_d, pitch_d) from the velocity errors (Eqs. 25-28), sign-corrected, tilt limited.
 
     The desired horizontal acceleration K e is limited to g tan(tilt_max) in
@@ -137,40 +142,36 @@ def attitude_from_velocity_error(vx: float, vy: float, vx_ref: float, vy_ref: fl
     """
     ax = k1 * (vx_ref - vx)                       # Eqs. 25-26 times K1, K2
     ay = k2 * (vy_ref - vy)
-    a_max = gravity * math.tan(tilt_max)
-    a = math.hypot(ax, ay)
-    if a > a_max:
-        ax *= a_max / a
-        ay *= a_max / a
-    u1 = u1 if u1 > 1e-6 else 1e-6
+    a_max = gravity * ns.tan(tilt_max)
+    a = ns.hypot(ax, ay)
+    over = a > a_max
+    scale = ns.where(over, a_max / ns.where(over, a, 1.0), 1.0)
+    ax = ax * scale
+    ay = ay * scale
+    u1 = ns.maximum(u1, 1e-6)
     sx = mass * ax / u1
     sy = mass * ay / u1
-    sy_, cy_ = math.sin(yaw), math.cos(yaw)
-    roll_d = math.asin(_clip(sy * cy_ - sx * sy_, -1.0, 1.0))
-    pitch_d = math.asin(_clip(-(sx * cy_ + sy * sy_) / math.cos(roll_d), -1.0, 1.0))
-    return _clip(roll_d, -tilt_max, tilt_max), _clip(pitch_d, -tilt_max, tilt_max)
+    sy_, cy_ = ns.sin(yaw), ns.cos(yaw)
+    roll_d = ns.asin(ns.clip(sy * cy_ - sx * sy_, -1.0, 1.0))
+    pitch_d = ns.asin(ns.clip(-(sx * cy_ + sy * sy_) / ns.cos(roll_d), -1.0, 1.0))
+    return ns.clip(roll_d, -tilt_max, tilt_max), ns.clip(pitch_d, -tilt_max, tilt_max)
 
 
-def position_to_velocity(pos_n: float | None, pos_e: float | None, x: float, y: float, gain: float,
-                         v_ff_n: float, v_ff_e: float, speed_max: float) -> tuple[float, float]:
+def position_to_velocity(pos_n: float, pos_e: float, x: float, y: float, gain: float,
+                         v_ff_n: float, v_ff_e: float, speed_max: float, ns=SCALAR) -> tuple[float, float]:
     """Outer position-hold loop, per axis: P on the error plus feed-forward; an axis
-    with no position target passes its velocity through. Norm-limited to speed_max."""
-    vn = v_ff_n if pos_n is None else v_ff_n + gain * (pos_n - x)
-    ve = v_ff_e if pos_e is None else v_ff_e + gain * (pos_e - y)
-    v = math.hypot(vn, ve)
-    if v > speed_max:
-        vn *= speed_max / v
-        ve *= speed_max / v
-    return vn, ve
+    with no position target (NaN) passes its velocity through. Norm-limited to speed_max."""
+    vn = ns.where(ns.isnan(pos_n), v_ff_n, v_ff_n + gain * (pos_n - x))
+    ve = ns.where(ns.isnan(pos_e), v_ff_e, v_ff_e + gain * (pos_e - y))
+    v = ns.hypot(vn, ve)
+    over = v > speed_max
+    scale = ns.where(over, speed_max / ns.where(over, v, 1.0), 1.0)
+    return vn * scale, ve * scale
 
 
 def wrap_pi(angle: float) -> float:
     """Angle in [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _clip(x: float, lo: float, hi: float) -> float:
-    return lo if x < lo else (hi if x > hi else x)
 
 
 # ---- mixer and ESC -------------------------------------------------------------
@@ -183,8 +184,7 @@ class MixerOutput:
     yaw_saturated: bool                                  # yaw could not be met in full
 
 
-def mix(u1: float, u2: float, u3: float, u4: float, k_thrust: float, k_drag: float,
-        speed_sq_min: float, speed_sq_max: float) -> MixerOutput:
+def mix(u1, u2, u3, u4, k_thrust, k_drag, speed_sq_min, speed_sq_max, ns=SCALAR) -> MixerOutput:
     """Invert u = M Omega^2 (the paper's input definitions) with prioritized saturation.
 
     Roll/pitch first (scaled down only if their spread alone does not fit), then
@@ -195,42 +195,41 @@ def mix(u1: float, u2: float, u3: float, u4: float, k_thrust: float, k_drag: flo
     a = u2 / k_thrust
     b = u3 / k_thrust
     c = u4 / k_drag
-    # roll/pitch parts per motor (1 front, 2 right, 3 rear, 4 left)
-    rp = (0.5 * b, -0.5 * a, -0.5 * b, 0.5 * a)
+    # roll/pitch parts per motor (1 front, 2 right, 3 rear, 4 left): (b/2, -a/2, -b/2, a/2),
+    # symmetric, so their spread is max(|a|, |b|) and their extremes +-half of it
     span = speed_sq_max - speed_sq_min
-    rp_spread = max(rp) - min(rp)
+    rp_spread = ns.maximum(abs(a), abs(b))
     attitude_saturated = rp_spread > span
-    if attitude_saturated:
-        k = span / rp_spread
-        rp = tuple(x * k for x in rp)
+    k = ns.where(attitude_saturated, span / ns.where(attitude_saturated, rp_spread, 1.0), 1.0)
+    rp = (0.5 * b * k, -0.5 * a * k, -0.5 * b * k, 0.5 * a * k)
+    rp_max = 0.5 * rp_spread * k
     base = 0.25 * t
-    lo = base + min(rp)
-    hi = base + max(rp)
-    if hi > speed_sq_max:
-        base -= hi - speed_sq_max
-    elif lo < speed_sq_min:
-        base += speed_sq_min - lo
+    hi = base + rp_max
+    lo = base - rp_max
+    base = ns.where(hi > speed_sq_max, base - (hi - speed_sq_max),
+                    ns.where(lo < speed_sq_min, base + (speed_sq_min - lo), base))
     # yaw parts: 1 and 3 clockwise (negative yaw torque), 2 and 4 counter-clockwise
-    yw = (-0.25 * c, 0.25 * c, -0.25 * c, 0.25 * c)
+    cw, ccw = -0.25 * c, 0.25 * c
+    yw = (cw, ccw, cw, ccw)
     k_yaw = 1.0
     for x, y in zip(rp, yw):
         s = base + x
-        if y > 0.0 and s + y > speed_sq_max:
-            k_yaw = min(k_yaw, max(0.0, (speed_sq_max - s) / y))
-        elif y < 0.0 and s + y < speed_sq_min:
-            k_yaw = min(k_yaw, max(0.0, (speed_sq_min - s) / y))
-    out = tuple(_clip(base + x + k_yaw * y, speed_sq_min, speed_sq_max) for x, y in zip(rp, yw))
+        y_safe = ns.where(y != 0.0, y, 1.0)
+        room = ns.where((y > 0.0) & (s + y > speed_sq_max), ns.maximum(0.0, (speed_sq_max - s) / y_safe),
+                        ns.where((y < 0.0) & (s + y < speed_sq_min), ns.maximum(0.0, (speed_sq_min - s) / y_safe), 1.0))
+        k_yaw = ns.minimum(k_yaw, room)
+    out = tuple(ns.clip(base + x + k_yaw * y, speed_sq_min, speed_sq_max) for x, y in zip(rp, yw))
     return MixerOutput(out, attitude_saturated, k_yaw < 1.0)  # type: ignore[arg-type]
 
 
-def esc_voltage(rotor_speed_cmd_radps: float, af_motor: tuple[float, float, float], gear_ratio: float,
-                voltage_max: float) -> float:
+def esc_voltage(rotor_speed_cmd_radps, af_motor: tuple[float, float, float], gear_ratio,
+                supply_voltage_v, health=1.0, ns=SCALAR):
     """ESC: the armature voltage that holds the commanded speed in steady state (Eq. 16 = 0),
-    saturated to [0, voltage_max]. The motor's own lag (Eq. 16) then shapes the response."""
-    a, b, c = af_motor
-    w = rotor_speed_cmd_radps * gear_ratio
-    v = (a * w + b * w * w) / c
-    return 0.0 if v < 0.0 else (voltage_max if v > voltage_max else v)
+    saturated to [0, supply_voltage_v] (what the battery can give now). ``health`` 0 is a
+    failed motor or ESC: no voltage reaches it. The motor's own lag (Eq. 16) then shapes the
+    response. Battery voltage and motor health are inputs, like the command."""
+    v = steady_voltage_v(rotor_speed_cmd_radps * gear_ratio, *af_motor)
+    return ns.clip(v, 0.0, supply_voltage_v) * health
 
 
 # ---- one control step ------------------------------------------------------------
@@ -258,23 +257,25 @@ class Estimate:
 class Reference:
     """What a flight mode asks of the controller at one control step.
 
-    Horizontal, per axis: a position (not None) held by the outer loop with the
-    velocity as feed-forward, or a velocity alone; norm-limited to speed_max. Vertical: the paper's
-    altitude reference z_ref (down) and its rate vz_ref. Yaw: angle and rate.
-    Or explicit attitude (roll_ref/pitch_ref not None), bypassing Eqs. 25-28.
+    Horizontal, per axis: a position (a number; NaN: none) held by the outer loop
+    with the velocity as feed-forward, or a velocity alone; norm-limited to
+    speed_max. Vertical: the paper's altitude reference z_ref (down) and its
+    rate vz_ref. Yaw: angle and rate. Or explicit attitude (roll_ref and
+    pitch_ref numbers, not NaN), bypassing Eqs. 25-28. Every field is a float
+    (or, for a swarm, an array of floats): no None, so one law serves both.
     """
 
     z_ref: float
     vz_ref: float = 0.0
     vel_n: float = 0.0
     vel_e: float = 0.0
-    pos_n: float | None = None
-    pos_e: float | None = None
+    pos_n: float = math.nan
+    pos_e: float = math.nan
     yaw_ref: float = 0.0
     yaw_rate_ref: float = 0.0
     speed_max: float = 12.0
-    roll_ref: float | None = None
-    pitch_ref: float | None = None
+    roll_ref: float = math.nan
+    pitch_ref: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)
@@ -315,44 +316,67 @@ class ControlOutput:
     yaw_saturated: bool
 
 
+@dataclass(frozen=True, slots=True)
+class ControlConstants:
+    """What the chain needs of an airframe, precomputed (floats, or arrays for a swarm)."""
+
+    mass_kg: float
+    gravity_mps2: float
+    thrust_max_n: float
+    k_thrust: float
+    k_drag: float
+    speed_sq_idle: float
+    speed_sq_max: float
+    law: RotationalLaw
+
+    @classmethod
+    def from_airframe(cls, af: Airframe) -> ControlConstants:
+        return cls(af.mass_kg, af.gravity_mps2, af.thrust_max_n, af.k_thrust_n_per_radps2,
+                   af.k_drag_nm_per_radps2, af.speed_idle_radps ** 2, af.rotor_speed_max_radps ** 2,
+                   RotationalLaw.from_airframe(af))
+
+
+def control_step(est: Estimate, ref: Reference, g: Gains, k: ControlConstants,
+                 euler_kinematics: bool = True, ns=SCALAR) -> ControlOutput:
+    """One step of the whole chain: reference -> rotor speed commands. Pure."""
+    m, grav = k.mass_kg, k.gravity_mps2
+    # outer loop: position -> velocity
+    vn, ve = position_to_velocity(ref.pos_n, ref.pos_e, est.x, est.y, g.pos_p,
+                                  ref.vel_n, ref.vel_e, ref.speed_max, ns)
+    # altitude (Eqs. 23-24)
+    u1 = altitude_thrust(est.z, est.vz, ref.z_ref, ref.vz_ref, est.roll, est.pitch,
+                         g.alt_kp, g.alt_kd, m, grav, k.thrust_max_n, ns)
+    # desired attitude (Eqs. 25-28), unless the reference gives it
+    roll_v, pitch_v = attitude_from_velocity_error(est.vx, est.vy, vn, ve, est.yaw, u1,
+                                                   g.vel_k1, g.vel_k2, m, grav, g.tilt_max, ns)
+    from_velocity = ns.isnan(ref.roll_ref) | ns.isnan(ref.pitch_ref)
+    roll_d = ns.where(from_velocity, roll_v, ref.roll_ref)
+    pitch_d = ns.where(from_velocity, pitch_v, ref.pitch_ref)
+    # attitude (Eqs. 33-34); Euler rates for the PD
+    if euler_kinematics:
+        droll, dpitch, dyaw = euler_rates_from_body_rates(est.roll, est.pitch, est.p, est.q, est.r, ns)
+    else:
+        droll, dpitch, dyaw = est.p, est.q, est.r
+    w1 = euler_accel_command(est.roll, droll, roll_d, 0.0, 0.0, g.rp_kp, g.rp_kd)
+    w2 = euler_accel_command(est.pitch, dpitch, pitch_d, 0.0, 0.0, g.rp_kp, g.rp_kd)
+    yaw_err = wrap_pi(est.yaw - ref.yaw_ref)
+    w3 = euler_accel_command(yaw_err, dyaw, 0.0, ref.yaw_rate_ref, 0.0, g.yaw_kp, g.yaw_kd)
+    u2, u3, u4 = linearizing_torques(k.law, est.roll, est.pitch, est.p, est.q, est.r,
+                                     droll, dpitch, dyaw, w1, w2, w3, euler_kinematics, ns)
+    mixed = mix(u1, u2, u3, u4, k.k_thrust, k.k_drag, k.speed_sq_idle, k.speed_sq_max, ns)
+    speeds = tuple(ns.sqrt(s) for s in mixed.rotor_speed_sq)
+    return ControlOutput(u1, u2, u3, u4, roll_d, pitch_d, speeds,  # type: ignore[arg-type]
+                         mixed.attitude_saturated, mixed.yaw_saturated)
+
+
 class Controller:
     """The whole chain for one airframe. Holds only constants; ``step`` is pure."""
 
     def __init__(self, af: Airframe, *, euler_kinematics: bool = True) -> None:
         self.af = af
-        self.law = RotationalLaw.from_airframe(af)
+        self.constants = ControlConstants.from_airframe(af)
+        self.law = self.constants.law
         self.euler_kinematics = euler_kinematics
-        self.speed_sq_max = af.rotor_speed_max_radps ** 2
-        self.speed_sq_idle = af.speed_idle_radps ** 2
 
     def step(self, est: Estimate, ref: Reference, g: Gains) -> ControlOutput:
-        af = self.af
-        m, grav = af.mass_kg, af.gravity_mps2
-        # outer loop: position -> velocity
-        vn, ve = position_to_velocity(ref.pos_n, ref.pos_e, est.x, est.y, g.pos_p,
-                                      ref.vel_n, ref.vel_e, ref.speed_max)
-        # altitude (Eqs. 23-24)
-        u1 = altitude_thrust(est.z, est.vz, ref.z_ref, ref.vz_ref, est.roll, est.pitch,
-                             g.alt_kp, g.alt_kd, m, grav, af.thrust_max_n)
-        # desired attitude (Eqs. 25-28)
-        if ref.roll_ref is not None and ref.pitch_ref is not None:
-            roll_d, pitch_d = ref.roll_ref, ref.pitch_ref
-        else:
-            roll_d, pitch_d = attitude_from_velocity_error(est.vx, est.vy, vn, ve, est.yaw, u1,
-                                                           g.vel_k1, g.vel_k2, m, grav, g.tilt_max)
-        # attitude (Eqs. 33-34); Euler rates for the PD
-        if self.euler_kinematics:
-            droll, dpitch, dyaw = euler_rates_from_body_rates(est.roll, est.pitch, est.p, est.q, est.r)
-        else:
-            droll, dpitch, dyaw = est.p, est.q, est.r
-        w1 = euler_accel_command(est.roll, droll, roll_d, 0.0, 0.0, g.rp_kp, g.rp_kd)
-        w2 = euler_accel_command(est.pitch, dpitch, pitch_d, 0.0, 0.0, g.rp_kp, g.rp_kd)
-        yaw_err = wrap_pi(est.yaw - ref.yaw_ref)
-        w3 = euler_accel_command(yaw_err, dyaw, 0.0, ref.yaw_rate_ref, 0.0, g.yaw_kp, g.yaw_kd)
-        u2, u3, u4 = linearizing_torques(self.law, est.roll, est.pitch, est.p, est.q, est.r,
-                                         droll, dpitch, dyaw, w1, w2, w3, self.euler_kinematics)
-        mixed = mix(u1, u2, u3, u4, af.k_thrust_n_per_radps2, af.k_drag_nm_per_radps2,
-                    self.speed_sq_idle, self.speed_sq_max)
-        speeds = tuple(math.sqrt(s) for s in mixed.rotor_speed_sq)
-        return ControlOutput(u1, u2, u3, u4, roll_d, pitch_d, speeds,  # type: ignore[arg-type]
-                             mixed.attitude_saturated, mixed.yaw_saturated)
+        return control_step(est, ref, g, self.constants, self.euler_kinematics)

@@ -4,7 +4,11 @@ Both are pure functions ``f(state, inputs, params) -> state derivative`` built
 only from ``+ - * /``, ``abs`` and ``** 0.5``, so the very same code runs on
 plain Python floats (one vehicle, fastest) and on numpy arrays (many vehicles,
 one array per state variable: structure of arrays). Non-smooth parts (ground
-contact) go through a tiny math namespace, :data:`SCALAR` or :data:`ARRAY`.
+contact) go through the tiny math namespace of :mod:`vehicle.mathns`.
+
+The state layout is defined once, by :class:`PlantState`'s field order;
+:class:`PlantIndex` names its positions and slices for code that works on
+the plain lists of the hot path.
 
 Frames (DESIGN.md): world = local NED, body = FRD, q_wxyz rotates body to
 world, thrust along -z_body. Motors 1 front, 2 right, 3 rear, 4 left; 1 and 3
@@ -20,6 +24,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from vehicle.airframe import Airframe
+from vehicle.mathns import ARRAY, SCALAR  # noqa: F401  (ARRAY: for callers stepping batches)
 
 
 class PlantState(NamedTuple):
@@ -42,6 +47,22 @@ class PlantState(NamedTuple):
     w2_radps: Any
     w3_radps: Any
     w4_radps: Any
+
+
+_FIELD = {name: i for i, name in enumerate(PlantState._fields)}
+
+
+class PlantIndex:
+    """Named positions in a full-plant state sequence (from PlantState's field order)."""
+
+    Z = _FIELD["z_d_m"]
+    VZ = _FIELD["vz_d_mps"]
+    POSITION = slice(_FIELD["x_n_m"], _FIELD["z_d_m"] + 1)
+    VELOCITY = slice(_FIELD["vx_n_mps"], _FIELD["vz_d_mps"] + 1)
+    QUATERNION = slice(_FIELD["qw"], _FIELD["qz"] + 1)
+    BODY_RATES = slice(_FIELD["p_radps"], _FIELD["r_radps"] + 1)
+    MOTOR_SPEEDS = slice(_FIELD["w1_radps"], _FIELD["w4_radps"] + 1)
+    SIZE = len(PlantState._fields)
 
 
 class PlantInputs(NamedTuple):
@@ -162,11 +183,7 @@ def plant_derivative(s: PlantState, u: PlantInputs, P: PlantParams) -> tuple:
     s2 = o2 * o2
     s3 = o3 * o3
     s4 = o4 * o4
-    kt = P.k_thrust
-    thrust = kt * (s1 + s2 + s3 + s4)                 # u1, Eq. 2 summed
-    tau_x = P.arm_k_thrust * (s4 - s2)                # l u2
-    tau_y = P.arm_k_thrust * (s1 - s3)                # l u3
-    tau_z = P.k_drag * (s2 + s4 - s1 - s3)            # u4 (Eq. 3 reaction torques)
+    thrust, tau_x, tau_y, tau_z = rotor_wrench(s1, s2, s3, s4, P.k_thrust, P.arm_k_thrust, P.k_drag)
 
     # third column of R (body z axis in world), and the rest only if drag is on
     r02 = 2.0 * (qx * qz + qw * qy)
@@ -212,6 +229,17 @@ def plant_derivative(s: PlantState, u: PlantInputs, P: PlantParams) -> tuple:
     dw3 = c * v3 - (a + b * w3) * w3
     dw4 = c * v4 - (a + b * w4) * w4
     return (vx, vy, vz, ax, ay, az, dqw, dqx, dqy, dqz, dp, dq, dr, dw1, dw2, dw3, dw4)
+
+
+def rotor_wrench(s1, s2, s3, s4, k_thrust: float, arm_k_thrust: float, k_drag: float):
+    """u = M Omega^2 (Eqs. 2-3 and the paper's input definitions) from squared rotor
+    speeds: (u1, l u2, l u3, u4) = thrust (N), roll, pitch and yaw torques (N m)."""
+    return (
+        k_thrust * (s1 + s2 + s3 + s4),               # u1, Eq. 2 summed
+        arm_k_thrust * (s4 - s2),                     # l u2
+        arm_k_thrust * (s1 - s3),                     # l u3
+        k_drag * (s2 + s4 - s1 - s3),                 # u4 (Eq. 3 reaction torques)
+    )
 
 
 def reduced_derivative(s: ReducedState, u: ReducedInputs, P: PlantParams) -> tuple:
@@ -261,29 +289,13 @@ def rk4_step(f, s, u, P, h: float) -> list:
 # ---- non-smooth parts, written against a tiny math namespace ------------------
 
 
-class _Scalar:
-    sqrt = staticmethod(math.sqrt)
-
-    @staticmethod
-    def where(cond, a, b):
-        return a if cond else b
-
-
-class _Array:
-    sqrt = staticmethod(np.sqrt)
-    where = staticmethod(np.where)
-
-
-SCALAR = _Scalar()
-ARRAY = _Array()
-
-
 def normalize_quaternion(s, ns=SCALAR) -> list:
     """Project the attitude back onto the unit sphere after a step."""
-    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    Q = PlantIndex.QUATERNION
+    qw, qx, qy, qz = s[Q]
     inv = 1.0 / ns.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     s = s if isinstance(s, list) else list(s)      # rk4_step returns a fresh list: edit it in place
-    s[6], s[7], s[8], s[9] = qw * inv, qx * inv, qy * inv, qz * inv
+    s[Q] = qw * inv, qx * inv, qy * inv, qz * inv
     return s
 
 
@@ -299,37 +311,41 @@ def ground_contact(s, ns=SCALAR) -> list:
     z = 0, no velocity, level attitude with its heading kept, no body rates.
     Returns the state unchanged when airborne.
     """
-    z, vz = s[2], s[5]
+    I = PlantIndex
+    z, vz = s[I.Z], s[I.VZ]
     if ns is SCALAR:
         if not in_ground_contact(z, vz):
             return s
         contact = True
     else:
         contact = (z >= 0.0) & (vz >= 0.0)      # in_ground_contact, elementwise
-    qw, qx, qy, qz = s[6:10]
+    qw, qx, qy, qz = s[I.QUATERNION]
+    x, y, _ = s[I.POSITION]
+    vx, vy, _ = s[I.VELOCITY]
+    p, q, r = s[I.BODY_RATES]
     # heading-only quaternion with the same yaw: normalize (qw, 0, 0, qz) of the
     # swing-twist decomposition about world z
     n = ns.sqrt(qw * qw + qz * qz)
     n = ns.where(n > 1e-12, n, 1.0)
     yw, yz = qw / n, qz / n
     w = ns.where
+    # the order of PlantState: position, velocity, quaternion, body rates, motors
     return [
-        s[0], s[1], w(contact, 0.0, z),
-        w(contact, 0.0, s[3]), w(contact, 0.0, s[4]), w(contact, 0.0, vz),
+        x, y, w(contact, 0.0, z),
+        w(contact, 0.0, vx), w(contact, 0.0, vy), w(contact, 0.0, vz),
         w(contact, yw, qw), w(contact, 0.0, qx), w(contact, 0.0, qy), w(contact, yz, qz),
-        w(contact, 0.0, s[10]), w(contact, 0.0, s[11]), w(contact, 0.0, s[12]),
-    ] + list(s[13:])
+        w(contact, 0.0, p), w(contact, 0.0, q), w(contact, 0.0, r),
+    ] + list(s[I.MOTOR_SPEEDS])
 
 
 # ---- attitude conversions (one place) -----------------------------------------
 
 
-def euler_from_quaternion(qw: float, qx: float, qy: float, qz: float) -> tuple[float, float, float]:
+def euler_from_quaternion(qw, qx, qy, qz, ns=SCALAR) -> tuple:
     """ZYX Euler (roll, pitch, yaw) of R = Rz(yaw) Ry(pitch) Rx(roll) (paper Eq. 8)."""
-    roll = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-    sp = 2.0 * (qw * qy - qz * qx)
-    pitch = math.asin(1.0 if sp > 1.0 else (-1.0 if sp < -1.0 else sp))
-    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    roll = ns.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    pitch = ns.asin(ns.clip(2.0 * (qw * qy - qz * qx), -1.0, 1.0))
+    yaw = ns.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
     return roll, pitch, yaw
 
 
@@ -352,11 +368,11 @@ def body_rates_from_euler_rates(roll, pitch, droll, dpitch, dyaw) -> tuple[float
     return (droll - sp * dyaw, cr * dpitch + sr * cp * dyaw, -sr * dpitch + cr * cp * dyaw)
 
 
-def euler_rates_from_body_rates(roll, pitch, p, q, r) -> tuple[float, float, float]:
+def euler_rates_from_body_rates(roll, pitch, p, q, r, ns=SCALAR) -> tuple:
     """euler_dot = W(roll, pitch) omega_frd for ZYX Euler angles (singular at pitch = +-90 deg)."""
-    sr, cr = math.sin(roll), math.cos(roll)
-    dyaw = (sr * q + cr * r) / math.cos(pitch)
-    return p + math.sin(pitch) * dyaw, cr * q - sr * r, dyaw
+    sr, cr = ns.sin(roll), ns.cos(roll)
+    dyaw = (sr * q + cr * r) / ns.cos(pitch)
+    return p + ns.sin(pitch) * dyaw, cr * q - sr * r, dyaw
 
 
 def hover_state(af: Airframe, *, z_d_m: float = 0.0, yaw: float = 0.0) -> PlantState:

@@ -41,6 +41,7 @@ _GROUND_TOL_M = 0.01
 _LANDED_SPEED_MPS = 0.15
 _LANDED_TIME_S = 0.3
 _TAKEOFF_DETECT_ALT_M = 0.1
+TAKEOFF_DETECT_ALT_M = _TAKEOFF_DETECT_ALT_M   # for callers that skip quiescent vehicles
 # OFFBOARD needs setpoints faster than 2 Hz: the newest must be this fresh.
 _OFFBOARD_STREAM_MAX_AGE_S = 0.5
 # Velocity commands move the altitude reference; it never runs further than
@@ -221,6 +222,15 @@ class FlightModes:
 
     def _stream_ok(self, now: float, pv: ParamValues) -> bool:
         return now - self._setpoint_time_s <= min(_OFFBOARD_STREAM_MAX_AGE_S, pv["COM_OF_LOSS_T"])
+
+    @property
+    def quiescent(self) -> bool:
+        """True when update() changes nothing for as long as the vehicle stays on the
+        ground (z above -_TAKEOFF_DETECT_ALT_M) and no command arrives: disarmed,
+        landed, and not in OFFBOARD (whose stream timeout is a timer). A swarm skips
+        such vehicles' modes, which is what makes a thousand idle vehicles cheap."""
+        return (self._initialized and not self.armed and self.landed
+                and self.mode is not FlightMode.OFFBOARD and self.landed_state is LandedState.ON_GROUND)
 
     # ---------------------------------------------------------------- transitions
 
@@ -429,5 +439,6 @@ class FlightModes:
             self._yaw_ref = wrap_pi(est.yaw + lead)
         else:
             yaw_rate = 0.0
-        return Reference(z_ref=self._z_ref, vz_ref=vz_ref, vel_n=vn or 0.0, vel_e=ve or 0.0, pos_n=pn, pos_e=pe,
+        return Reference(z_ref=self._z_ref, vz_ref=vz_ref, vel_n=vn or 0.0, vel_e=ve or 0.0,
+                         pos_n=math.nan if pn is None else pn, pos_e=math.nan if pe is None else pe,
                          yaw_ref=self._yaw_ref, yaw_rate_ref=yaw_rate, speed_max=pv["MPC_XY_VEL_MAX"])

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 from vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from vehicle.control import Controller, Gains, Reference
 from vehicle.params import ParameterStore
-from vehicle.plant import FullPlant, PlantModel, ReducedPlant
+from vehicle.dynamics import ReducedInputs
+from vehicle.plant import FullPlant, PlantModel, ReducedPlant, esc_inputs
 
 CSV_COLUMNS = ("t", "roll", "pitch", "yaw", "x", "y", "z", "vx", "vy", "vz", "u1", "u2", "u3", "u4",
                "omega1", "omega2", "omega3", "omega4", "roll_d", "pitch_d")
@@ -64,9 +65,9 @@ def run_paper(model: PlantModel = PlantModel.FULL, af: Airframe = DEFAULT_AIRFRA
             est = plant.estimate()
             out = ctrl.step(est, ref, gains)
             if reduced:
-                plant.set_inputs(out.u1_n, out.u2_n, out.u3_n, out.u4_nm)  # type: ignore[union-attr]
+                inputs = ReducedInputs(out.u1_n, out.u2_n, out.u3_n, out.u4_nm)
             else:
-                plant.set_rotor_speed_commands(out.rotor_speed_cmd_radps)  # type: ignore[union-attr]
+                inputs = esc_inputs(af, out.rotor_speed_cmd_radps)
         if k % sample_every == 0:
             est = plant.estimate()
             if reduced:
@@ -79,5 +80,5 @@ def run_paper(model: PlantModel = PlantModel.FULL, af: Airframe = DEFAULT_AIRFRA
             rows.append((k * dt, est.roll, est.pitch, est.yaw, est.x, est.y, est.z, est.vx, est.vy, est.vz,
                          *u, *omegas, out.roll_d, out.pitch_d))
         if k < n_steps:
-            plant.step()
+            plant.step(inputs)
     return rows

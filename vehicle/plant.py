@@ -5,11 +5,11 @@ it with fixed-step RK4; the equations themselves are in vehicle.dynamics."""
 from __future__ import annotations
 
 import enum
-import math
 
 from vehicle.airframe import Airframe
 from vehicle.control import Estimate, esc_voltage
 from vehicle.dynamics import (
+    PlantIndex,
     PlantInputs,
     PlantParams,
     PlantState,
@@ -24,7 +24,9 @@ from vehicle.dynamics import (
     quaternion_from_euler,
     reduced_derivative,
     rk4_step,
+    rotor_wrench,
 )
+from vehicle.motor import steady_speed_radps
 
 
 class PlantModel(enum.Enum):
@@ -34,7 +36,9 @@ class PlantModel(enum.Enum):
 
 
 class FullPlant:
-    """Rigid body + rotors + motors. ``step`` takes commanded propeller speeds."""
+    """Rigid body + rotors + motors. ``step(inputs)`` takes the armature voltages
+    (what the ESC applied, from the battery it had) and the wind: every input is
+    explicit, nothing reaches the plant by writing its attributes."""
 
     def __init__(self, af: Airframe, state: PlantState, *, dt_s: float, ideal_actuators: bool = False,
                  body_drag: bool = True, ground: bool = True) -> None:
@@ -44,12 +48,8 @@ class FullPlant:
         self.dt_s = dt_s
         self.ideal_actuators = ideal_actuators
         self.ground = ground
-        self.voltages: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        self.inputs = PlantInputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)   # the last applied, for outputs
         self._motor = af.motor_coefficients
-        self.motor_health = [1.0, 1.0, 1.0, 1.0]    # 0 = failed motor (no voltage reaches it)
-        self.supply_voltage_v = af.voltage_max_v     # what the ESC can apply (the battery's voltage)
-        self._inputs_key: tuple | None = None
-        self._inputs = PlantInputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     @classmethod
     def from_euler(cls, af: Airframe, *, position_ned=(0.0, 0.0, 0.0), velocity_ned=(0.0, 0.0, 0.0),
@@ -62,59 +62,68 @@ class FullPlant:
         st = PlantState(*position_ned, *velocity_ned, *q, *w, omega, omega, omega, omega)
         return cls(af, st, **kw)
 
-    def set_rotor_speed_commands(self, speeds_radps: tuple[float, float, float, float], armed: bool = True) -> None:
-        """The ESC stage: commanded propeller speed -> saturated armature voltage."""
-        af = self.af
-        if not armed:
-            self.voltages = (0.0, 0.0, 0.0, 0.0)
-            return
+    def step(self, inputs: PlantInputs) -> None:
+        """One RK4 step with the inputs held. With ideal actuators the rotors sit at
+        the speed their voltage holds (Eq. 16's steady state) instead of lagging."""
+        s = self.state
         if self.ideal_actuators:
-            # the rotor is at its commanded speed; hold it there over the step
-            for i, w in enumerate(speeds_radps):
-                self.state[13 + i] = w * af.gear_ratio * (1.0 if self.motor_health[i] > 0.0 else 0.0)
-            a, b, c = self._motor
-            self.voltages = tuple((a * x + b * x * x) / c for x in self.state[13:17])  # type: ignore[assignment]
-            return
-        h = self.motor_health
-        self.voltages = tuple(  # type: ignore[assignment]
-            esc_voltage(w, self._motor, af.gear_ratio, self.supply_voltage_v) * h[i] for i, w in enumerate(speeds_radps)
-        )
-
-    def step(self, wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-        key = (self.voltages, wind_ned)
-        if key != self._inputs_key:           # inputs change at the control rate, not every step
-            v = self.voltages
-            self._inputs = PlantInputs(v[0], v[1], v[2], v[3], wind_ned[0], wind_ned[1], wind_ned[2])
-            self._inputs_key = key
-        s = rk4_step(plant_derivative, self.state, self._inputs, self.params, self.dt_s)
+            s = list(s)
+            s[PlantIndex.MOTOR_SPEEDS] = (steady_speed_radps(v, *self._motor) for v in inputs[:4])
+        s = rk4_step(plant_derivative, s, inputs, self.params, self.dt_s)
         s = normalize_quaternion(s)
         if self.ground:
             s = ground_contact(s)
         self.state = s
+        self.inputs = inputs
 
-    def acceleration_ned(self, wind_ned=(0.0, 0.0, 0.0)) -> tuple[float, float, float]:
-        v = self.voltages
-        d = plant_derivative(self.state, PlantInputs(v[0], v[1], v[2], v[3], *wind_ned), self.params)
-        if self.ground and in_ground_contact(self.state[2], self.state[5]) and d[5] >= 0.0:
+    def acceleration_ned(self) -> tuple[float, float, float]:
+        """The acceleration under the last applied inputs (zero while the ground holds it)."""
+        s, I = self.state, PlantIndex
+        d = plant_derivative(s, self.inputs, self.params)
+        if self.ground and in_ground_contact(s[I.Z], s[I.VZ]) and d[I.VZ] >= 0.0:
             return (0.0, 0.0, 0.0)
-        return d[3], d[4], d[5]
+        return d[I.VELOCITY]
 
     def estimate(self) -> Estimate:
-        s = self.state
-        roll, pitch, yaw = euler_from_quaternion(s[6], s[7], s[8], s[9])
-        return Estimate(s[0], s[1], s[2], s[3], s[4], s[5], roll, pitch, yaw, s[10], s[11], s[12])
+        return estimate_from_state(self.state)
+
+    @property
+    def voltages(self) -> tuple[float, float, float, float]:
+        return tuple(self.inputs[:4])  # type: ignore[return-value]
 
     @property
     def rotor_speeds_radps(self) -> tuple[float, float, float, float]:
         g = 1.0 / self.af.gear_ratio
-        return tuple(w * g for w in self.state[13:17])  # type: ignore[return-value]
+        return tuple(w * g for w in self.state[PlantIndex.MOTOR_SPEEDS])  # type: ignore[return-value]
 
     def thrust_and_torques(self) -> tuple[float, float, float, float]:
         """Actual (u1, l u2, l u3, u4) from the rotor speeds."""
-        af = self.af
-        s1, s2, s3, s4 = (w * w for w in self.rotor_speeds_radps)
-        kt, kd, l_ = af.k_thrust_n_per_radps2, af.k_drag_nm_per_radps2, af.arm_length_m
-        return kt * (s1 + s2 + s3 + s4), l_ * kt * (s4 - s2), l_ * kt * (s1 - s3), kd * (s2 + s4 - s1 - s3)
+        P = self.params
+        return rotor_wrench(*(w * w for w in self.rotor_speeds_radps), P.k_thrust, P.arm_k_thrust, P.k_drag)
+
+
+def esc_inputs(af: Airframe, speed_cmds_radps, *, supply_voltage_v: float | None = None,
+               motor_health=(1.0, 1.0, 1.0, 1.0), wind_ned_mps=(0.0, 0.0, 0.0)) -> PlantInputs:
+    """The plant's inputs when the ESC drives the commanded propeller speeds from a
+    supply (default: the full battery) into motors of the given health."""
+    supply = af.voltage_max_v if supply_voltage_v is None else supply_voltage_v
+    motor, gear = af.motor_coefficients, af.gear_ratio
+    v = [esc_voltage(w, motor, gear, supply, h) for w, h in zip(speed_cmds_radps, motor_health)]
+    return PlantInputs(v[0], v[1], v[2], v[3], *wind_ned_mps)
+
+
+def estimate_from_state(s) -> Estimate:
+    """What the controller sees of a full-plant state (perfect knowledge)."""
+    I = PlantIndex
+    x, y, z = s[I.POSITION]
+    vx, vy, vz = s[I.VELOCITY]
+    roll, pitch, yaw = euler_from_quaternion(*s[I.QUATERNION])
+    p, q, r = s[I.BODY_RATES]
+    return Estimate(x, y, z, vx, vy, vz, roll, pitch, yaw, p, q, r)
+
+
+_REDUCED_Z = ReducedState._fields.index("z_d_m")
+_REDUCED_VZ = ReducedState._fields.index("vz_d_mps")
 
 
 class ReducedPlant:
@@ -126,7 +135,6 @@ class ReducedPlant:
         self.state: list[float] = list(state)
         self.dt_s = dt_s
         self.ground = ground
-        self.inputs = ReducedInputs(af.weight_n, 0.0, 0.0, 0.0)
 
     @classmethod
     def from_euler(cls, af: Airframe, *, position_ned=(0.0, 0.0, 0.0), velocity_ned=(0.0, 0.0, 0.0),
@@ -135,17 +143,17 @@ class ReducedPlant:
                           euler[2], euler_rates[2])
         return cls(af, st, **kw)
 
-    def set_inputs(self, u1: float, u2: float, u3: float, u4: float) -> None:
-        self.inputs = ReducedInputs(u1, u2, u3, u4)
-
-    def step(self, wind_ned=(0.0, 0.0, 0.0)) -> None:
-        s = rk4_step(reduced_derivative, self.state, self.inputs, self.params, self.dt_s)
-        if self.ground and s[2] > 0.0:
-            s[2] = 0.0
-            s[5] = min(s[5], 0.0)
+    def step(self, inputs: ReducedInputs) -> None:
+        """One RK4 step with u1..u4 held."""
+        s = rk4_step(reduced_derivative, self.state, inputs, self.params, self.dt_s)
+        z, vz = _REDUCED_Z, _REDUCED_VZ
+        if self.ground and s[z] > 0.0:
+            s[z] = 0.0
+            s[vz] = min(s[vz], 0.0)
         self.state = s
 
     def estimate(self) -> Estimate:
-        s = self.state
-        return Estimate(s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[8], s[10], s[7], s[9], s[11])
+        s = ReducedState(*self.state)
+        return Estimate(s.x_n_m, s.y_e_m, s.z_d_m, s.vx_n_mps, s.vy_e_mps, s.vz_d_mps,
+                        s.phi_rad, s.theta_rad, s.psi_rad, s.phi_dot_radps, s.theta_dot_radps, s.psi_dot_radps)
 

@@ -11,18 +11,16 @@ from __future__ import annotations
 
 import math
 import random
-from collections import deque
 
 from vehicle.airframe import DEFAULT_AIRFRAME, Airframe
+from vehicle.battery import battery_current_a, battery_voltage_v, remaining_fraction
 from vehicle.control import Controller, ControlOutput, Gains
-from vehicle.dynamics import PlantState, euler_from_quaternion, quaternion_from_euler
+from vehicle.dynamics import PlantIndex, PlantInputs, PlantState, euler_from_quaternion, quaternion_from_euler
+from vehicle.events import EVENT_LOG_LEN, EventLog  # noqa: F401  (EVENT_LOG_LEN: for readers)
 from vehicle.interface import Battery, Command, CommandResult, Counters, Event, FlightMode, Severity, Snapshot
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
-from vehicle.plant import FullPlant
-
-
-EVENT_LOG_LEN = 256   # events kept for readers that lag (a STATUSTEXT burst is a few)
+from vehicle.plant import FullPlant, esc_inputs
 
 
 class Wind:
@@ -48,40 +46,40 @@ class Wind:
 
 
 class Vehicle:
-    """One quadrotor. Single-threaded: call everything from the loop that steps it."""
+    """One quadrotor. Single-threaded: call everything from the loop that steps it.
+
+    Each control step: modes -> controller -> ESC (given the battery's voltage and
+    each motor's health, explicit inputs) -> battery; each physics step: the plant
+    under those voltages and the wind. :class:`vehicle.fleet.Fleet` runs the same
+    functions over arrays for many vehicles.
+    """
 
     def __init__(self, airframe: Airframe = DEFAULT_AIRFRAME, params: ParameterStore | None = None, *,
                  physics_rate_hz: float = 1000.0, control_rate_hz: float = 250.0, seed: int = 0,
                  wind: Wind | None = None, body_drag: bool = True, initial_yaw_rad: float = 0.0) -> None:
-        ratio = physics_rate_hz / control_rate_hz
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ValueError(f"physics rate {physics_rate_hz} Hz must be a whole multiple of the control rate {control_rate_hz} Hz")
+        self.dt_s, self.control_dt_s, self._ratio = step_sizes(physics_rate_hz, control_rate_hz)
         self.airframe = airframe
         self.params = params or ParameterStore()
-        self.dt_s = 1.0 / physics_rate_hz
-        self.control_dt_s = 1.0 / control_rate_hz
-        self._ratio = round(ratio)
         self._steps = 0
         self._control_steps = 0
         self.seed = seed
         self.wind = wind or Wind(seed=seed)
         self._wind_now = (0.0, 0.0, 0.0)
-        q = quaternion_from_euler(0.0, 0.0, initial_yaw_rad)
-        state = PlantState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        self.plant = FullPlant(airframe, state, dt_s=self.dt_s, body_drag=body_drag)
+        self.plant = FullPlant(airframe, initial_state(initial_yaw_rad), dt_s=self.dt_s, body_drag=body_drag)
         self.controller = Controller(airframe)
         self.modes = FlightModes(self.params)
         self._gains_for: ParamValues | None = None
         self._gains: Gains | None = None
         self._output: ControlOutput | None = None
+        self._voltages = (0.0, 0.0, 0.0, 0.0)
+        # feedback into the ESC, as explicit inputs of each control step
+        self.motor_health = [1.0, 1.0, 1.0, 1.0]    # 0 = failed motor (no voltage reaches it)
+        self.supply_voltage_v = airframe.voltage_max_v
         self._consumed_mah = 0.0
         self._current_a = 0.0
         self._snapshot: Snapshot | None = None
         self._snapshot_step = -1
-        # Events for several readers (the MAVLink bridge, the zenoh mirror): the
-        # last EVENT_LOG_LEN, numbered from 0; each reader keeps its own cursor.
-        self._event_log: deque[Event] = deque(maxlen=EVENT_LOG_LEN)
-        self._events_logged = 0
+        self._events = EventLog()
         self._drained_upto = 0
 
     # ---- time ----
@@ -109,13 +107,9 @@ class Vehicle:
         Start from 0. A reader more than EVENT_LOG_LEN events behind gets the
         newest EVENT_LOG_LEN only."""
         if self.modes.events:
-            self._event_log.extend(self.modes.events)
-            self._events_logged += len(self.modes.events)
+            self._events.extend(self.modes.events)
             self.modes.events = []
-        first = self._events_logged - len(self._event_log)
-        if cursor >= self._events_logged:
-            return [], self._events_logged
-        return list(self._event_log)[max(0, cursor - first):], self._events_logged
+        return self._events.since(cursor)
 
     def drain_events(self) -> list[Event]:
         """Events since the last drain_events (one reader's cursor, kept here)."""
@@ -124,9 +118,8 @@ class Vehicle:
 
     def fail_motor(self, index: int) -> None:
         """Failure injection: motor 1..4 stops receiving voltage."""
-        if index not in (1, 2, 3, 4):
-            raise ValueError(f"motor index must be 1..4, got {index}")
-        self.plant.motor_health[index - 1] = 0.0
+        check_motor_index(index)
+        self.motor_health[index - 1] = 0.0
         self.modes.notify(self.time_s, Severity.CRITICAL, f"Motor {index} failed")
 
     def step(self) -> None:
@@ -134,7 +127,8 @@ class Vehicle:
         if self._steps % self._ratio == 0:
             self._control()
         self._wind_now = self.wind.update(self.dt_s)
-        self.plant.step(self._wind_now)
+        v = self._voltages
+        self.plant.step(PlantInputs(v[0], v[1], v[2], v[3], *self._wind_now))
         self._steps += 1
 
     def run_for(self, duration_s: float) -> None:
@@ -152,74 +146,92 @@ class Vehicle:
         af = self.airframe
         if not self.modes.armed:
             self._output = None
-            self.plant.set_rotor_speed_commands((0.0, 0.0, 0.0, 0.0), armed=False)
+            cmds = (0.0, 0.0, 0.0, 0.0)
         elif ref is None:
             idle = af.speed_idle_radps
             self._output = None
-            self.plant.set_rotor_speed_commands((idle, idle, idle, idle))
+            cmds = (idle, idle, idle, idle)
         else:
             assert self._gains is not None
             self._output = self.controller.step(est, ref, self._gains)
-            self.plant.set_rotor_speed_commands(self._output.rotor_speed_cmd_radps)
-        self._update_battery()
-        # the ESC cannot give the motors more than the battery has (sag under load, discharge)
-        self.plant.supply_voltage_v = min(self.airframe.voltage_max_v, self._battery_voltage())
-
-    def _update_battery(self) -> None:
-        """Battery current from the motors' electrical power (Eq. 13 with L = 0)."""
-        af = self.airframe
-        km, r = af.k_m_v_s_per_rad, af.resistance_ohm
-        v_batt = self._battery_voltage()
-        power = 0.0
-        for v, w in zip(self.plant.voltages, self.plant.state[13:17]):
-            i = (v - km * w) / r
-            if i > 0.0:
-                power += v * i
-        self._current_a = power / v_batt + 0.3        # + avionics
+            cmds = self._output.rotor_speed_cmd_radps
+        self._voltages = esc_inputs(af, cmds, supply_voltage_v=self.supply_voltage_v,
+                                    motor_health=self.motor_health)[:4]
+        # the battery under this load; the ESC cannot give the motors more than it has
+        v_batt = battery_voltage_v(self._consumed_mah, self._current_a, af.cells, af.capacity_mah)
+        self._current_a = battery_current_a(self._voltages, self.plant.state[PlantIndex.MOTOR_SPEEDS],
+                                            af.k_m_v_s_per_rad, af.resistance_ohm, v_batt)
         self._consumed_mah += self._current_a * self.control_dt_s / 3.6
+        self.supply_voltage_v = min(af.voltage_max_v, self._battery_voltage())
 
     def _battery_voltage(self) -> float:
-        remaining = self._remaining()
-        cells = self.airframe.cells
-        return cells * (3.5 + 0.7 * remaining) - 0.01 * self._current_a
-
-    def _remaining(self) -> float:
-        return max(0.0, 1.0 - self._consumed_mah / self.airframe.capacity_mah)
+        af = self.airframe
+        return battery_voltage_v(self._consumed_mah, self._current_a, af.cells, af.capacity_mah)
 
     def snapshot(self) -> Snapshot:
         if self._snapshot is not None and self._snapshot_step == self._steps:
             return self._snapshot
-        s = self.plant.state
-        af = self.airframe
-        roll, pitch, yaw = euler_from_quaternion(s[6], s[7], s[8], s[9])
-        rotors = self.plant.rotor_speeds_radps
-        w_max = af.rotor_speed_max_radps
         out = self._output
-        if out is None:
-            thrust, torque = 0.0, (0.0, 0.0, 0.0)
-        else:
-            thrust = out.u1_n
-            torque = (af.arm_length_m * out.u2_n, af.arm_length_m * out.u3_n, out.u4_nm)
-        m = self.modes
-        snap = Snapshot(
-            time_s=self.time_s,
-            position_ned_m=(s[0], s[1], s[2]),
-            velocity_ned_mps=(s[3], s[4], s[5]),
-            acceleration_ned_mps2=self.plant.acceleration_ned(self._wind_now),
-            q_wxyz=(s[6], s[7], s[8], s[9]),
-            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw,
-            omega_frd_radps=(s[10], s[11], s[12]),
-            rotor_speed_radps=rotors,
-            motor_voltage_v=self.plant.voltages,
-            motor_output=tuple(min(1.0, w / w_max) for w in rotors),  # type: ignore[arg-type]
-            thrust_n=thrust,
-            torque_nm=torque,
-            armed=m.armed,
-            mode=m.mode,
-            landed_state=m.landed_state,
-            battery=Battery(self._battery_voltage(), self._current_a, self._consumed_mah, self._remaining()),
-            setpoint=m.active_setpoint if m.mode is FlightMode.OFFBOARD else None,
-            counters=Counters(m.commands_rejected, m.setpoints_rejected, self._steps, self._control_steps),
+        af = self.airframe
+        battery = Battery(self._battery_voltage(), self._current_a, self._consumed_mah,
+                          remaining_fraction(self._consumed_mah, af.capacity_mah))
+        snap = build_snapshot(
+            self.time_s, self.plant.state, self.plant.acceleration_ned(), self._voltages, af,
+            thrust_n=0.0 if out is None else out.u1_n,
+            torque_lu=(0.0, 0.0, 0.0) if out is None else (out.u2_n, out.u3_n, out.u4_nm),
+            modes=self.modes, battery=battery, steps=self._steps, control_steps=self._control_steps,
         )
         self._snapshot, self._snapshot_step = snap, self._steps
         return snap
+
+
+def step_sizes(physics_rate_hz: float, control_rate_hz: float) -> tuple[float, float, int]:
+    """(physics dt, control dt, physics steps per control step); the rates must nest."""
+    ratio = physics_rate_hz / control_rate_hz
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ValueError(f"physics rate {physics_rate_hz} Hz must be a whole multiple of the control rate {control_rate_hz} Hz")
+    return 1.0 / physics_rate_hz, 1.0 / control_rate_hz, round(ratio)
+
+
+def initial_state(yaw_rad: float = 0.0) -> PlantState:
+    """At rest on the ground at home, level, facing yaw_rad, rotors stopped."""
+    q = quaternion_from_euler(0.0, 0.0, yaw_rad)
+    return PlantState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def check_motor_index(index: int) -> None:
+    if index not in (1, 2, 3, 4):
+        raise ValueError(f"motor index must be 1..4, got {index}")
+
+
+def build_snapshot(time_s: float, state, acceleration_ned_mps2, voltages_v, af: Airframe, *,
+                   thrust_n: float, torque_lu: tuple[float, float, float], modes: FlightModes,
+                   battery: Battery, steps: int, control_steps: int) -> Snapshot:
+    """The telemetry snapshot of one vehicle from its plant state (a sequence of
+    floats in PlantState's order) and what its control step commanded."""
+    I = PlantIndex
+    roll, pitch, yaw = euler_from_quaternion(*state[I.QUATERNION])
+    g = 1.0 / af.gear_ratio
+    rotors = tuple(w * g for w in state[I.MOTOR_SPEEDS])
+    w_max = af.rotor_speed_max_radps
+    l_ = af.arm_length_m
+    return Snapshot(
+        time_s=time_s,
+        position_ned_m=tuple(state[I.POSITION]),
+        velocity_ned_mps=tuple(state[I.VELOCITY]),
+        acceleration_ned_mps2=tuple(acceleration_ned_mps2),
+        q_wxyz=tuple(state[I.QUATERNION]),
+        roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw,
+        omega_frd_radps=tuple(state[I.BODY_RATES]),
+        rotor_speed_radps=rotors,  # type: ignore[arg-type]
+        motor_voltage_v=tuple(voltages_v),
+        motor_output=tuple(min(1.0, w / w_max) for w in rotors),  # type: ignore[arg-type]
+        thrust_n=thrust_n,
+        torque_nm=(l_ * torque_lu[0], l_ * torque_lu[1], torque_lu[2]),
+        armed=modes.armed,
+        mode=modes.mode,
+        landed_state=modes.landed_state,
+        battery=battery,
+        setpoint=modes.active_setpoint if modes.mode is FlightMode.OFFBOARD else None,
+        counters=Counters(modes.commands_rejected, modes.setpoints_rejected, steps, control_steps),
+    )
