@@ -1,0 +1,129 @@
+"""A swarm runs the solo vehicle's laws over arrays: vehicle k of a fleet follows the
+trajectory of a solo vehicle given the same commands at the same instants."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from vehicle.airframe import DEFAULT_AIRFRAME
+from vehicle.fleet import Fleet
+from vehicle.interface import (
+    Arm, FlightMode, Land, Result, SetMode, Setpoint, SetpointCommand, SetpointFrame, Takeoff,
+)
+from vehicle.sim import Vehicle
+
+TOLERANCE_M = 1e-9
+
+
+def _script(step: int):
+    """Commands by physics step (1 kHz): take off, fly offboard velocity then
+    position setpoints with yaw, then land. One list, given to both vehicles."""
+    if step == 100:
+        return [Arm()]
+    if step == 200:
+        return [Takeoff(altitude_m=6.0)]
+    if 8_000 <= step < 40_000 and step % 50 == 0:          # a 20 Hz setpoint stream
+        if step < 24_000:
+            sp = Setpoint(SetpointFrame.LOCAL_NED, velocity_mps=(2.0, -1.0, -0.3), yaw_rad=0.8)
+        else:
+            sp = Setpoint(SetpointFrame.LOCAL_NED, position_m=(5.0, 12.0, -4.0), yaw_rate_radps=0.2)
+        cmds = [SetpointCommand(sp)]
+        if step == 8_100:
+            cmds.append(SetMode(FlightMode.OFFBOARD))
+        return cmds
+    if step == 40_000:
+        return [Land()]
+    return []
+
+
+def _fly_side_by_side(fleet: Fleet, k: int, solo: Vehicle, seconds: float) -> float:
+    worst = 0.0
+    for step in range(round(seconds / solo.dt_s)):
+        for cmd in _script(step):
+            assert fleet.vehicle(k).submit(cmd) == solo.submit(cmd)
+        fleet.step()
+        solo.step()
+        if step % 100 == 0:
+            a, b = fleet.vehicle(k).state()[:3], solo.plant.state[:3]
+            worst = max(worst, max(abs(x - y) for x, y in zip(a, b)))
+    return worst
+
+
+def test_vehicle_k_of_a_swarm_follows_its_solo_twin_for_60_s(capsys):
+    fleet = Fleet(3, seeds=[0, 1, 2])
+    solo = Vehicle(seed=1)
+    worst = _fly_side_by_side(fleet, 1, solo, 60.0)
+    with capsys.disabled():
+        print(f"\n  swarm vs solo over 60 s: worst position difference {worst:.2e} m")
+    assert worst <= TOLERANCE_M
+    a, b = fleet.vehicle(1).snapshot(), solo.snapshot()
+    assert a.mode is b.mode and a.armed == b.armed and a.landed_state is b.landed_state
+    assert math.hypot(b.position_ned_m[0], b.position_ned_m[1]) > 10.0      # it did fly somewhere
+    assert not b.armed                                                      # landed and auto-disarmed
+    for other in (0, 2):                                                    # the others never moved
+        s = fleet.vehicle(other).snapshot()
+        assert s.position_ned_m == (0.0, 0.0, 0.0) and not s.armed
+
+
+def test_airframes_may_differ_per_vehicle():
+    heavy = dataclasses.replace(DEFAULT_AIRFRAME, mass_kg=0.8)
+    fleet = Fleet(2, [DEFAULT_AIRFRAME, heavy])
+    solos = [Vehicle(DEFAULT_AIRFRAME, seed=0), Vehicle(heavy, seed=1)]
+    for k, solo in enumerate(solos):
+        for v in (fleet.vehicle(k), solo):
+            assert v.submit(Arm()).result is Result.ACCEPTED
+            assert v.submit(Takeoff(altitude_m=3.0)).result is Result.ACCEPTED
+    worst = 0.0
+    for step in range(4000):
+        fleet.step()
+        for k, solo in enumerate(solos):
+            solo.step()
+            if step % 250 == 0:
+                worst = max(worst, max(abs(x - y) for x, y in zip(fleet.vehicle(k).state()[:3], solo.plant.state[:3])))
+    assert worst <= TOLERANCE_M
+    # the heavier one needs more thrust to hover: the constants really are per vehicle
+    assert fleet.vehicle(1).snapshot().thrust_n > fleet.vehicle(0).snapshot().thrust_n * 1.2
+
+
+def test_idle_vehicles_skip_their_modes_until_a_command_wakes_them():
+    fleet = Fleet(4)
+    fleet.run_for(0.02)
+    assert fleet._quiet.all()                      # disarmed on the ground: nothing to evaluate
+    fleet.vehicle(2).submit(Arm())
+    fleet.run_for(0.02)
+    assert list(fleet._quiet) == [True, True, False, True]
+    assert fleet.vehicle(2).snapshot().armed and not fleet.vehicle(1).snapshot().armed
+    # an armed vehicle idles its rotors; the others get no voltage at all
+    assert all(v[2] > 0.0 for v in fleet.voltages) and all(v[1] == 0.0 for v in fleet.voltages)
+
+
+def test_a_failed_motor_is_an_input_of_that_vehicle_only():
+    fleet = Fleet(2)
+    for k in range(2):
+        fleet.vehicle(k).submit(Arm())
+        fleet.vehicle(k).submit(Takeoff(altitude_m=3.0))
+    fleet.run_for(4.0)
+    fleet.vehicle(0).fail_motor(3)
+    fleet.run_for(0.05)
+    assert fleet.voltages[2][0] == 0.0 and fleet.voltages[2][1] > 0.0
+    events, _ = fleet.vehicle(0).events_since(0)
+    assert any("Motor 3 failed" in e.text for e in events)
+    assert not any("Motor" in e.text for e in fleet.vehicle(1).events_since(0)[0])
+
+
+def test_fleet_arguments_are_checked():
+    with pytest.raises(ValueError, match="at least one vehicle"):
+        Fleet(0)
+    with pytest.raises(ValueError, match="seeds has 1 entries for n=2"):
+        Fleet(2, seeds=[3])
+    with pytest.raises(ValueError, match="motor index"):
+        Fleet(1).vehicle(0).fail_motor(5)
+
+
+def test_the_state_is_one_array_per_variable():
+    fleet = Fleet(5)
+    assert len(fleet.state) == 17 and all(isinstance(a, np.ndarray) and a.shape == (5,) for a in fleet.state)

@@ -1,0 +1,320 @@
+"""Many vehicles on one clock, over arrays: the swarm's core.
+
+A :class:`Fleet` holds N whole vehicles. The plant state is one numpy array per
+state variable (structure of arrays, in :class:`~vehicle.dynamics.PlantState`'s
+order), and each step runs the very functions a solo
+:class:`~vehicle.sim.Vehicle` runs -- ``plant_derivative`` / ``rk4_step``,
+``control_step`` (Eqs. 23-34, mixer), ``esc_voltage``, the battery -- with the
+array math namespace. There is no second copy of any law: a vehicle of a fleet
+follows the trajectory its solo twin follows under the same commands at the
+same instants (the physics to the bit; the control laws to the last ulp of
+libm's sin/cos).
+
+Flight modes stay per-vehicle Python logic (one :class:`FlightModes` each),
+and run only for vehicles where they can change something: a vehicle that is
+disarmed on the ground, with no command pending, is skipped (its modes would
+return the same nothing), so an idle swarm costs the physics alone. Each
+vehicle has its own parameters, events and airframe (airframes may differ: their
+constants become arrays).
+
+:meth:`Fleet.vehicle` gives vehicle k's handle with the small interface the
+bridges use (``submit``, ``snapshot``, ``events_since``, ``params``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from vehicle.airframe import DEFAULT_AIRFRAME, Airframe
+from vehicle.battery import battery_current_a, battery_voltage_v, remaining_fraction
+from vehicle.control import ControlConstants, Estimate, Gains, Reference, control_step, esc_voltage
+from vehicle.dynamics import (
+    PlantIndex,
+    PlantInputs,
+    PlantParams,
+    euler_from_quaternion,
+    ground_contact,
+    in_ground_contact,
+    normalize_quaternion,
+    plant_derivative,
+    rk4_step,
+)
+from vehicle.events import EventLog
+from vehicle.interface import Battery, Command, CommandResult, Event, Severity, Snapshot
+from vehicle.mathns import ARRAY, stack
+from vehicle.modes import TAKEOFF_DETECT_ALT_M, FlightModes
+from vehicle.params import ParameterStore, ParamValues
+from vehicle.sim import Wind, build_snapshot, check_motor_index, initial_state, step_sizes
+
+_REFERENCE_FIELDS = tuple(f.name for f in dataclasses.fields(Reference))
+_GAIN_FIELDS = tuple(f.name for f in dataclasses.fields(Gains))
+
+
+class Fleet:
+    """N vehicles stepped together. Single-threaded, like :class:`~vehicle.sim.Vehicle`."""
+
+    def __init__(self, n: int, airframes: Airframe | Sequence[Airframe] = DEFAULT_AIRFRAME,
+                 params: Sequence[ParameterStore] | None = None, *,
+                 physics_rate_hz: float = 1000.0, control_rate_hz: float = 250.0,
+                 seeds: Sequence[int] | None = None, winds: Sequence[Wind] | None = None,
+                 body_drag: bool = True, initial_yaw_rad: Sequence[float] | None = None) -> None:
+        if n < 1:
+            raise ValueError(f"a fleet needs at least one vehicle, got n={n}")
+        afs = [airframes] * n if isinstance(airframes, Airframe) else list(airframes)
+        stores = [ParameterStore() for _ in range(n)] if params is None else list(params)
+        seeds = list(range(n)) if seeds is None else list(seeds)
+        yaws = [0.0] * n if initial_yaw_rad is None else list(initial_yaw_rad)
+        for name, seq in (("airframes", afs), ("params", stores), ("seeds", seeds), ("initial_yaw_rad", yaws)):
+            if len(seq) != n:
+                raise ValueError(f"{name} has {len(seq)} entries for n={n} vehicles")
+        self.n = n
+        self.dt_s, self.control_dt_s, self._ratio = step_sizes(physics_rate_hz, control_rate_hz)
+        self._steps = 0
+        self._control_steps = 0
+        # -- plant: one array per state variable; constants as arrays where vehicles differ
+        self.state: list[np.ndarray] = [np.array(col, dtype=float)
+                                        for col in zip(*(initial_state(y) for y in yaws))]
+        solo_params = [PlantParams.from_airframe(af, body_drag=body_drag) for af in afs]
+        if any(p.body_drag for p in solo_params):   # one formula for all: zero drag where none
+            solo_params = [dataclasses.replace(p, body_drag=True) for p in solo_params]
+        self.plant_params = stack(solo_params)
+        self.constants = stack([ControlConstants.from_airframe(af) for af in afs])
+        motor = [af.motor_coefficients for af in afs]
+        self._motor = tuple(np.array(c) if len(set(c)) > 1 else c[0] for c in zip(*motor))
+        self._gear = _column([af.gear_ratio for af in afs])
+        self._idle = _column([af.speed_idle_radps for af in afs])
+        self._voltage_max = _column([af.voltage_max_v for af in afs])
+        self._cells = _column([af.cells for af in afs])
+        self._capacity = _column([af.capacity_mah for af in afs])
+        self._km = _column([af.k_m_v_s_per_rad for af in afs])
+        self._resistance = _column([af.resistance_ohm for af in afs])
+        # -- per control step, explicit inputs and outputs of the actuator stage
+        zeros = lambda: np.zeros(n)  # noqa: E731
+        self.voltages = [zeros() for _ in range(4)]
+        self.motor_health = [np.ones(n) for _ in range(4)]
+        self.supply_voltage_v = np.array([af.voltage_max_v for af in afs], dtype=float)
+        self.consumed_mah = zeros()
+        self.current_a = zeros()
+        self.flying = np.zeros(n, dtype=bool)      # the controller's output drives the rotors
+        self.armed = np.zeros(n, dtype=bool)
+        self.thrust_n = zeros()
+        self.torque_lu = [zeros() for _ in range(3)]     # u2, u3 (at the arm), u4
+        # -- the controller's reference and gains, one array per field
+        defaults = Reference(z_ref=0.0)
+        self._ref = {f: np.full(n, float(getattr(defaults, f))) for f in _REFERENCE_FIELDS}
+        self._gains = {f: np.zeros(n) for f in _GAIN_FIELDS}
+        self._gains_for: list[ParamValues | None] = [None] * n
+        self._quiet = np.zeros(n, dtype=bool)        # modes would change nothing (see FlightModes.quiescent)
+        # -- wind: constant arrays unless some vehicle has gusts (then each draws its own, seeded)
+        self.winds = [Wind(seed=s) for s in seeds] if winds is None else list(winds)
+        self._gusty = any(w.gust_std > 0.0 for w in self.winds)
+        self.wind_ned = [np.array([w.mean[i] for w in self.winds], dtype=float) for i in range(3)]
+        self._vehicles = [FleetVehicle(self, k, afs[k], stores[k], solo_params[k]) for k in range(n)]
+        self._matrix_step = -1
+        self._matrix: np.ndarray | None = None
+
+    # ---- time (the runtime paces this like one vehicle) ----
+
+    @property
+    def time_s(self) -> float:
+        return self._steps * self.dt_s
+
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    @property
+    def steps_per_control(self) -> int:
+        return self._ratio
+
+    def vehicle(self, k: int) -> FleetVehicle:
+        return self._vehicles[k]
+
+    @property
+    def vehicles(self) -> list[FleetVehicle]:
+        return list(self._vehicles)
+
+    # ---- stepping ----
+
+    def step(self) -> None:
+        if self._steps % self._ratio == 0:
+            self._control()
+        if self._gusty:
+            gusts = [w.update(self.dt_s) for w in self.winds]
+            self.wind_ned = [np.array(c) for c in zip(*gusts)]
+        v, w = self.voltages, self.wind_ned
+        inputs = PlantInputs(v[0], v[1], v[2], v[3], w[0], w[1], w[2])
+        s = rk4_step(plant_derivative, self.state, inputs, self.plant_params, self.dt_s)
+        self.state = ground_contact(normalize_quaternion(s, ARRAY), ARRAY)
+        self._steps += 1
+
+    def run_for(self, duration_s: float) -> None:
+        for _ in range(round(duration_s / self.dt_s)):
+            self.step()
+
+    def _estimate(self) -> Estimate:
+        I, s = PlantIndex, self.state
+        roll, pitch, yaw = euler_from_quaternion(*s[I.QUATERNION], ARRAY)
+        return Estimate(*s[I.POSITION], *s[I.VELOCITY], roll, pitch, yaw, *s[I.BODY_RATES])
+
+    def _control(self) -> None:
+        now = self.time_s
+        est = self._estimate()
+        self._control_steps += 1
+        self._update_modes(now, est)
+        ref = Reference(**self._ref)
+        gains = Gains(**self._gains)
+        out = control_step(est, ref, gains, self.constants, True, ARRAY)
+        flying, armed = self.flying, self.armed
+        where = np.where
+        idle = where(armed, self._idle, 0.0)
+        for i in range(4):
+            cmd = where(flying, out.rotor_speed_cmd_radps[i], idle)
+            self.voltages[i] = esc_voltage(cmd, self._motor, self._gear, self.supply_voltage_v,
+                                           self.motor_health[i], ARRAY)
+        self.thrust_n = where(flying, out.u1_n, 0.0)
+        self.torque_lu = [where(flying, u, 0.0) for u in (out.u2_n, out.u3_n, out.u4_nm)]
+        # the battery under this load; the ESC cannot give the motors more than it has
+        v_batt = battery_voltage_v(self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY)
+        self.current_a = battery_current_a(self.voltages, self.state[PlantIndex.MOTOR_SPEEDS], self._km,
+                                           self._resistance, v_batt, ARRAY)
+        self.consumed_mah = self.consumed_mah + self.current_a * self.control_dt_s / 3.6
+        self.supply_voltage_v = np.minimum(self._voltage_max, battery_voltage_v(
+            self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY))
+
+    def _update_modes(self, now: float, est: Estimate) -> None:
+        """Each vehicle's modes, for the vehicles where they can change something."""
+        active = np.flatnonzero(~self._quiet | (est.z < -TAKEOFF_DETECT_ALT_M))
+        if active.size == 0:
+            return
+        columns = np.array(dataclasses.astuple(est))[:, active].T.tolist()
+        ref_cols, gain_cols = self._ref, self._gains
+        dt = self.control_dt_s
+        for k, col in zip(active.tolist(), columns):
+            vehicle = self._vehicles[k]
+            modes = vehicle.modes
+            ref = modes.update(now, Estimate(*col), dt)
+            self.armed[k] = modes.armed
+            self._quiet[k] = modes.quiescent
+            if ref is None:
+                self.flying[k] = False
+                continue
+            self.flying[k] = True
+            for f in _REFERENCE_FIELDS:
+                ref_cols[f][k] = getattr(ref, f)
+            pv = vehicle.params.values()
+            if pv is not self._gains_for[k]:
+                g = Gains.from_params(pv)
+                for f in _GAIN_FIELDS:
+                    gain_cols[f][k] = getattr(g, f)
+                self._gains_for[k] = pv
+
+    # ---- per-vehicle reads ----
+
+    def state_matrix(self) -> np.ndarray:
+        """The plant state as a (17, N) array, built once per step for the readers."""
+        if self._matrix_step != self._steps:
+            self._matrix = np.array(self.state)
+            self._matrix_step = self._steps
+        assert self._matrix is not None
+        return self._matrix
+
+    def _wake(self, k: int) -> None:
+        self._quiet[k] = False
+
+
+class FleetVehicle:
+    """Vehicle k of a fleet, with the interface of a solo Vehicle (what the MAVLink
+    and zenoh bridges call). Its time is the fleet's."""
+
+    def __init__(self, fleet: Fleet, index: int, airframe: Airframe, params: ParameterStore,
+                 plant_params: PlantParams) -> None:
+        self.fleet = fleet
+        self.index = index
+        self.airframe = airframe
+        self.params = params
+        self.modes = FlightModes(params)
+        self._plant_params = plant_params
+        self._events = EventLog()
+        self._drained_upto = 0
+        self._snapshot: Snapshot | None = None
+        self._snapshot_step = -1
+
+    @property
+    def time_s(self) -> float:
+        return self.fleet.time_s
+
+    @property
+    def steps(self) -> int:
+        return self.fleet.steps
+
+    @property
+    def dt_s(self) -> float:
+        return self.fleet.dt_s
+
+    @property
+    def steps_per_control(self) -> int:
+        return self.fleet.steps_per_control
+
+    def state(self) -> list[float]:
+        """This vehicle's plant state, in PlantState's order."""
+        return self.fleet.state_matrix()[:, self.index].tolist()
+
+    def estimate(self) -> Estimate:
+        s, I = self.state(), PlantIndex
+        roll, pitch, yaw = euler_from_quaternion(*s[I.QUATERNION])
+        return Estimate(*s[I.POSITION], *s[I.VELOCITY], roll, pitch, yaw, *s[I.BODY_RATES])
+
+    def submit(self, command: Command) -> CommandResult:
+        """Decide a command now; its effect starts at the next control step."""
+        result = self.modes.submit(command, self.fleet.time_s, self.estimate())
+        self.fleet._wake(self.index)
+        return result
+
+    def events_since(self, cursor: int) -> tuple[list[Event], int]:
+        if self.modes.events:
+            self._events.extend(self.modes.events)
+            self.modes.events = []
+        return self._events.since(cursor)
+
+    def drain_events(self) -> list[Event]:
+        events, self._drained_upto = self.events_since(self._drained_upto)
+        return events
+
+    def fail_motor(self, index: int) -> None:
+        """Failure injection: motor 1..4 stops receiving voltage."""
+        check_motor_index(index)
+        self.fleet.motor_health[index - 1][self.index] = 0.0
+        self.modes.notify(self.fleet.time_s, Severity.CRITICAL, f"Motor {index} failed")
+        self.fleet._wake(self.index)
+
+    def snapshot(self) -> Snapshot:
+        fleet, k = self.fleet, self.index
+        if self._snapshot is not None and self._snapshot_step == fleet.steps:
+            return self._snapshot
+        s = self.state()
+        voltages = tuple(float(v[k]) for v in fleet.voltages)
+        wind = tuple(float(w[k]) for w in fleet.wind_ned)
+        inputs = PlantInputs(*voltages, *wind)
+        d = plant_derivative(s, inputs, self._plant_params)
+        I = PlantIndex
+        accel = (0.0, 0.0, 0.0) if in_ground_contact(s[I.Z], s[I.VZ]) and d[I.VZ] >= 0.0 else d[I.VELOCITY]
+        af = self.airframe
+        consumed, current = float(fleet.consumed_mah[k]), float(fleet.current_a[k])
+        battery = Battery(battery_voltage_v(consumed, current, af.cells, af.capacity_mah), current, consumed,
+                          remaining_fraction(consumed, af.capacity_mah))
+        snap = build_snapshot(
+            fleet.time_s, s, accel, voltages, af,
+            thrust_n=float(fleet.thrust_n[k]), torque_lu=tuple(float(u[k]) for u in fleet.torque_lu),
+            modes=self.modes, battery=battery, steps=fleet.steps, control_steps=fleet._control_steps,
+        )
+        self._snapshot, self._snapshot_step = snap, fleet.steps
+        return snap
+
+
+def _column(values: list[float]):
+    """A per-vehicle constant: a plain value when every vehicle has the same."""
+    return values[0] if all(v == values[0] for v in values) else np.array(values, dtype=float)
