@@ -89,16 +89,25 @@ def test_airframes_may_differ_per_vehicle():
     assert fleet.vehicle(1).snapshot().thrust_n > fleet.vehicle(0).snapshot().thrust_n * 1.2
 
 
-def test_idle_vehicles_skip_their_modes_until_a_command_wakes_them():
+def test_modes_decide_only_when_something_changed():
     fleet = Fleet(4)
-    fleet.run_for(0.02)
-    assert fleet._quiet.all()                      # disarmed on the ground: nothing to evaluate
+    fleet.run_for(1.0)
+    assert fleet.decisions == 4                    # the first control step only: idle vehicles sleep
     fleet.vehicle(2).submit(Arm())
     fleet.run_for(0.02)
-    assert list(fleet._quiet) == [True, True, False, True]
+    assert fleet.decisions == 5                    # the command woke vehicle 2 alone
     assert fleet.vehicle(2).snapshot().armed and not fleet.vehicle(1).snapshot().armed
     # an armed vehicle idles its rotors; the others get no voltage at all
     assert all(v[2] > 0.0 for v in fleet.voltages) and all(v[1] == 0.0 for v in fleet.voltages)
+    fleet.vehicle(2).submit(Takeoff(altitude_m=3.0))
+    fleet.run_for(10.0)
+    # takeoff detected, takeoff reached: a few decisions in 10 s, not 2500 (one per control step)
+    assert 5 < fleet.decisions < 20
+    assert fleet.vehicle(2).snapshot().altitude_m == pytest.approx(3.0, abs=0.1)
+    fleet.vehicle(1).params.set("MPC_XY_CRUISE", 4.0)     # a parameter change is a reason to decide
+    before = fleet.decisions
+    fleet.run_for(0.004)
+    assert fleet.decisions == before + 1
 
 
 def test_a_failed_motor_is_an_input_of_that_vehicle_only():

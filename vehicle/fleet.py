@@ -11,11 +11,14 @@ same instants (the physics to the bit; the control laws to the last ulp of
 libm's sin/cos).
 
 Flight modes stay per-vehicle Python logic (one :class:`FlightModes` each),
-and run only for vehicles where they can change something: a vehicle that is
-disarmed on the ground, with no command pending, is skipped (its modes would
-return the same nothing), so an idle swarm costs the physics alone. Each
-vehicle has its own parameters, events and airframe (airframes may differ: their
-constants become arrays).
+but they decide only when something changed (a command, a setpoint, a
+parameter) or when their watch fires (a timer, an altitude reached, home
+reached, the ground touched or left). Between decisions the reference is
+shaped for all vehicles at once over arrays (:mod:`vehicle.guidance`), and
+the watches are evaluated the same way, so a swarm calls into per-vehicle
+Python only for the few vehicles that woke. Each vehicle has its own
+parameters, events and airframe (airframes may differ: their constants
+become arrays).
 
 :meth:`Fleet.vehicle` gives vehicle k's handle with the small interface the
 bridges use (``submit``, ``snapshot``, ``events_since``, ``params``).
@@ -30,7 +33,7 @@ import numpy as np
 
 from vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from vehicle.battery import battery_current_a, battery_voltage_v, remaining_fraction
-from vehicle.control import ControlConstants, Estimate, Gains, Reference, control_step, esc_voltage
+from vehicle.control import ControlConstants, Estimate, Gains, control_step, esc_voltage
 from vehicle.dynamics import (
     PlantIndex,
     PlantInputs,
@@ -43,13 +46,15 @@ from vehicle.dynamics import (
     rk4_step,
 )
 from vehicle.events import EventLog
+from vehicle.guidance import Guidance, Watch, shape_reference, wake
 from vehicle.interface import Battery, Command, CommandResult, Event, Severity, Snapshot
 from vehicle.mathns import ARRAY, stack
-from vehicle.modes import TAKEOFF_DETECT_ALT_M, FlightModes
+from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
 from vehicle.sim import Wind, build_snapshot, check_motor_index, initial_state, step_sizes
 
-_REFERENCE_FIELDS = tuple(f.name for f in dataclasses.fields(Reference))
+_GUIDANCE_FIELDS = tuple(f.name for f in dataclasses.fields(Guidance))
+_WATCH_FIELDS = tuple(f.name for f in dataclasses.fields(Watch))
 _GAIN_FIELDS = tuple(f.name for f in dataclasses.fields(Gains))
 
 
@@ -102,12 +107,16 @@ class Fleet:
         self.armed = np.zeros(n, dtype=bool)
         self.thrust_n = zeros()
         self.torque_lu = [zeros() for _ in range(3)]     # u2, u3 (at the arm), u4
-        # -- the controller's reference and gains, one array per field
-        defaults = Reference(z_ref=0.0)
-        self._ref = {f: np.full(n, float(getattr(defaults, f))) for f in _REFERENCE_FIELDS}
+        # -- each vehicle's guidance and watch (its modes' last decision), the reference
+        #    shaper's state and the gains, one array per field
+        self._guidance = _columns(Guidance(), n)
+        self._watch = _columns(Watch(), n)
+        self._z_ref = zeros()
+        self._yaw_ref = zeros()
+        self._dirty = np.ones(n, dtype=bool)         # a decision is due (a command, a parameter)
         self._gains = {f: np.zeros(n) for f in _GAIN_FIELDS}
         self._gains_for: list[ParamValues | None] = [None] * n
-        self._quiet = np.zeros(n, dtype=bool)        # modes would change nothing (see FlightModes.quiescent)
+        self.decisions = 0                           # calls into per-vehicle mode logic, in all
         # -- wind: constant arrays unless some vehicle has gusts (then each draws its own, seeded)
         self.winds = [Wind(seed=s) for s in seeds] if winds is None else list(winds)
         self._gusty = any(w.gust_std > 0.0 for w in self.winds)
@@ -164,11 +173,16 @@ class Fleet:
         now = self.time_s
         est = self._estimate()
         self._control_steps += 1
-        self._update_modes(now, est)
-        ref = Reference(**self._ref)
-        gains = Gains(**self._gains)
-        out = control_step(est, ref, gains, self.constants, True, ARRAY)
-        flying, armed = self.flying, self.armed
+        guidance = Guidance(**self._guidance)
+        woke = self._dirty | wake(Watch(**self._watch), guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
+                                  self._z_ref, ARRAY)
+        if woke.any():
+            self._decide(np.flatnonzero(woke), now, est)
+        ref, self._z_ref, self._yaw_ref = shape_reference(guidance, self._z_ref, self._yaw_ref, est.z, est.yaw,
+                                                          self.control_dt_s, ARRAY)
+        armed = self.armed
+        self.flying = flying = armed & guidance.flying
+        out = control_step(est, ref, Gains(**self._gains), self.constants, True, ARRAY)
         where = np.where
         idle = where(armed, self._idle, 0.0)
         for i in range(4):
@@ -185,32 +199,30 @@ class Fleet:
         self.supply_voltage_v = np.minimum(self._voltage_max, battery_voltage_v(
             self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY))
 
-    def _update_modes(self, now: float, est: Estimate) -> None:
-        """Each vehicle's modes, for the vehicles where they can change something."""
-        active = np.flatnonzero(~self._quiet | (est.z < -TAKEOFF_DETECT_ALT_M))
-        if active.size == 0:
-            return
-        columns = np.array(dataclasses.astuple(est))[:, active].T.tolist()
-        ref_cols, gain_cols = self._ref, self._gains
-        dt = self.control_dt_s
-        for k, col in zip(active.tolist(), columns):
+    def _decide(self, woke: np.ndarray, now: float, est: Estimate) -> None:
+        """The modes of the vehicles that woke decide; their decisions go into the arrays."""
+        columns = np.array(dataclasses.astuple(est))[:, woke].T.tolist()
+        g_cols, w_cols, gain_cols = self._guidance, self._watch, self._gains
+        z_ref, yaw_ref = self._z_ref, self._yaw_ref
+        for k, col in zip(woke.tolist(), columns):
             vehicle = self._vehicles[k]
             modes = vehicle.modes
-            ref = modes.update(now, Estimate(*col), dt)
+            modes.decide(now, Estimate(*col), float(z_ref[k]), float(yaw_ref[k]))
+            z_ref[k], yaw_ref[k] = modes.z_ref, modes.yaw_ref
             self.armed[k] = modes.armed
-            self._quiet[k] = modes.quiescent
-            if ref is None:
-                self.flying[k] = False
-                continue
-            self.flying[k] = True
-            for f in _REFERENCE_FIELDS:
-                ref_cols[f][k] = getattr(ref, f)
+            g, w = modes.guidance, modes.watch
+            for f in _GUIDANCE_FIELDS:
+                g_cols[f][k] = getattr(g, f)
+            for f in _WATCH_FIELDS:
+                w_cols[f][k] = getattr(w, f)
             pv = vehicle.params.values()
             if pv is not self._gains_for[k]:
-                g = Gains.from_params(pv)
+                gains = Gains.from_params(pv)
                 for f in _GAIN_FIELDS:
-                    gain_cols[f][k] = getattr(g, f)
+                    gain_cols[f][k] = getattr(gains, f)
                 self._gains_for[k] = pv
+        self._dirty[woke] = False
+        self.decisions += len(columns)
 
     # ---- per-vehicle reads ----
 
@@ -222,8 +234,8 @@ class Fleet:
         assert self._matrix is not None
         return self._matrix
 
-    def _wake(self, k: int) -> None:
-        self._quiet[k] = False
+    def _mark_dirty(self, k: int) -> None:
+        self._dirty[k] = True
 
 
 class FleetVehicle:
@@ -236,7 +248,7 @@ class FleetVehicle:
         self.index = index
         self.airframe = airframe
         self.params = params
-        self.modes = FlightModes(params)
+        self.modes = FlightModes(params, on_dirty=lambda: fleet._mark_dirty(index))
         self._plant_params = plant_params
         self._events = EventLog()
         self._drained_upto = 0
@@ -270,9 +282,7 @@ class FleetVehicle:
 
     def submit(self, command: Command) -> CommandResult:
         """Decide a command now; its effect starts at the next control step."""
-        result = self.modes.submit(command, self.fleet.time_s, self.estimate())
-        self.fleet._wake(self.index)
-        return result
+        return self.modes.submit(command, self.fleet.time_s, self.estimate())
 
     def events_since(self, cursor: int) -> tuple[list[Event], int]:
         if self.modes.events:
@@ -289,7 +299,6 @@ class FleetVehicle:
         check_motor_index(index)
         self.fleet.motor_health[index - 1][self.index] = 0.0
         self.modes.notify(self.fleet.time_s, Severity.CRITICAL, f"Motor {index} failed")
-        self.fleet._wake(self.index)
 
     def snapshot(self) -> Snapshot:
         fleet, k = self.fleet, self.index
@@ -318,3 +327,8 @@ class FleetVehicle:
 def _column(values: list[float]):
     """A per-vehicle constant: a plain value when every vehicle has the same."""
     return values[0] if all(v == values[0] for v in values) else np.array(values, dtype=float)
+
+
+def _columns(record, n: int) -> dict[str, np.ndarray]:
+    """One array of n per field of a record of scalars, each filled with its value."""
+    return {f.name: np.full(n, getattr(record, f.name)) for f in dataclasses.fields(record)}

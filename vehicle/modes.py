@@ -1,21 +1,31 @@
 """Flight modes with PX4 semantics: arming, takeoff, hold, offboard, land, RTL.
 
-A state machine over simulated time. ``submit(command, now, est)`` decides a
-command at once with PX4's answers: a command refused because of the
-vehicle's state (arming in LAND, disarming in the air, OFFBOARD without a
-stream) is TEMPORARILY_REJECTED, as PX4's Commander answers; a command with
-an unusable value is DENIED; ``update(now, est, dt)`` runs once per control step and
-returns the controller's :class:`Reference`, or ``None`` when the rotors
-should idle (armed on the ground) or stop (disarmed). It never touches the
-plant; the simulator feeds it the estimate and applies what it returns.
+A state machine over simulated time that decides rarely. ``submit(command,
+now, est)`` decides a command at once with PX4's answers: a command refused
+because of the vehicle's state (arming in LAND, disarming in the air, OFFBOARD
+without a stream) is TEMPORARILY_REJECTED, as PX4's Commander answers; a
+command with an unusable value is DENIED.
+
+Between commands the modes do not run every control step. Each decision
+(``decide``) leaves a :class:`~vehicle.guidance.Guidance` -- how the
+controller's reference moves until the next decision -- and a
+:class:`~vehicle.guidance.Watch` -- the timer and the conditions (an altitude
+reached, home reached, the ground touched or left) that call for the next
+one. The driver (a solo Vehicle through :meth:`FlightModes.update`, or a
+swarm over arrays) shapes the reference every control step with
+:func:`~vehicle.guidance.shape_reference` and calls ``decide`` only when
+:func:`~vehicle.guidance.wake` says so, or after a command or a parameter
+change. The modes never touch the plant.
 """
 
 from __future__ import annotations
 
+import enum
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
 
-from vehicle.control import Estimate, Reference, wrap_pi
+from vehicle.control import Estimate, Reference
+from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, on_ground, shape_reference, wake
 from vehicle.interface import (
     Arm,
     Command,
@@ -30,40 +40,36 @@ from vehicle.interface import (
     SetMode,
     Setpoint,
     SetpointCommand,
-    SetpointFrame,
     Severity,
     Takeoff,
 )
 from vehicle.params import ParameterStore, ParamValues
+from vehicle.setpoints import NedSetpoint, check_limits, check_values, to_ned
 
-# A vehicle with its skids this close to the ground, this slow, this long, has landed.
-_GROUND_TOL_M = 0.01
-_LANDED_SPEED_MPS = 0.15
+# A vehicle on the ground (guidance.on_ground) this long has landed; one this high has taken off.
 _LANDED_TIME_S = 0.3
-_TAKEOFF_DETECT_ALT_M = 0.1
-TAKEOFF_DETECT_ALT_M = _TAKEOFF_DETECT_ALT_M   # for callers that skip quiescent vehicles
+TAKEOFF_DETECT_ALT_M = 0.1
 # OFFBOARD needs setpoints faster than 2 Hz: the newest must be this fresh.
 _OFFBOARD_STREAM_MAX_AGE_S = 0.5
-# Velocity commands move the altitude reference; it never runs further than
-# this from the vehicle (no wind-up against a limit).
-_Z_REF_LEAD_MAX_M = 1.0
-_Z_REF_BELOW_GROUND_M = 0.3
-_YAW_REF_LEAD_MAX_RAD = 0.5
+# Takeoff is done this close to its altitude with the reference settled; RTL's
+# climb this close to its altitude; RTL is home this close to it and this slow.
+_TAKEOFF_DONE_ALT_TOL_M = 0.1
+_TAKEOFF_DONE_REF_TOL_M = 0.05
+_RTL_CLIMB_TOL_M = 0.2
+_RTL_HOME_RADIUS_M = 0.3
+_RTL_HOME_SPEED_MPS = 0.3
 
 
-@dataclass(frozen=True, slots=True)
-class _NedSetpoint:
-    """A validated setpoint turned into local NED at the instant it arrived."""
-
-    position_m: tuple[float | None, float | None, float | None]
-    velocity_mps: tuple[float | None, float | None, float | None]
-    yaw_rad: float | None
-    yaw_rate_radps: float | None
-    original: Setpoint
+class RtlPhase(enum.Enum):
+    CLIMB = "climb"
+    RETURN = "return"
+    LAND = "land"
 
 
 class FlightModes:
-    def __init__(self, params: ParameterStore) -> None:
+    def __init__(self, params: ParameterStore, on_dirty: Callable[[], None] | None = None) -> None:
+        """``on_dirty`` is called whenever a decision becomes due outside the watch
+        (a command, a setpoint, a parameter change): a swarm marks the vehicle."""
         self.params = params
         self.armed = False
         self.mode = FlightMode.HOLD
@@ -72,25 +78,38 @@ class FlightModes:
         self.events: list[Event] = []
         self.commands_rejected = 0
         self.setpoints_rejected = 0
-        self._setpoint: _NedSetpoint | None = None
+        self.guidance = Guidance()
+        self.watch = Watch()
+        self.dirty = True                 # a decision is due at the next control step
+        self._on_dirty = on_dirty
+        # the reference shaper's state: the driver's between decisions
+        self.z_ref = 0.0
+        self.yaw_ref = 0.0
+        self._z_ref_set: float | None = None      # set by a command, applied at the next decision
+        self._yaw_ref_set: float | None = None
+        self._setpoint: NedSetpoint | None = None
         self._setpoint_time_s = -math.inf
         self._landed_since_s: float | None = 0.0
         self._armed_since_s = 0.0
         self._took_off_since_arming = False
-        # references the modes shape over time
         self._hold_n = 0.0
         self._hold_e = 0.0
         self._hold_z = 0.0
-        self._yaw_ref = 0.0
-        self._z_ref = 0.0
         self._takeoff_alt_m = 0.0
-        self._rtl_phase = "climb"
+        self._rtl_phase = RtlPhase.CLIMB
         self._rtl_z = 0.0
         self._initialized = False
+        params.subscribe(lambda name: self._mark_dirty())
+
+    def _mark_dirty(self) -> None:
+        self.dirty = True
+        if self._on_dirty is not None:
+            self._on_dirty()
 
     # ---------------------------------------------------------------- commands
 
     def submit(self, command: Command, now: float, est: Estimate) -> CommandResult:
+        self._mark_dirty()
         if isinstance(command, SetpointCommand):
             return self._accept_setpoint(command.setpoint, now, est)
         result = self._decide(command, now, est)
@@ -151,86 +170,19 @@ class FlightModes:
         return CommandResult(Result.UNSUPPORTED, f"unsupported command {type(command).__name__}")
 
     def _accept_setpoint(self, sp: Setpoint, now: float, est: Estimate) -> CommandResult:
-        reason = self._check_values(sp)
-        ned = None if reason else self._to_ned(sp, est)
-        reason = reason or self._check_limits(sp, ned)
+        reason = check_values(sp)
+        ned = None if reason else to_ned(sp, est)
+        reason = reason or check_limits(sp, ned, self.params.values())
         if reason:
             self.setpoints_rejected += 1
             return CommandResult(Result.DENIED, reason)
+        self._refresh_offboard_holds(est)
         self._setpoint = ned
         self._setpoint_time_s = now
         return CommandResult(Result.ACCEPTED)
 
-    @staticmethod
-    def _check_values(sp: Setpoint) -> str:
-        """Why a setpoint's values are unusable (nothing commanded, not a finite number), or ''."""
-        named = [("x", sp.position_m[0]), ("y", sp.position_m[1]), ("z", sp.position_m[2]),
-                 ("vx", sp.velocity_mps[0]), ("vy", sp.velocity_mps[1]), ("vz", sp.velocity_mps[2]),
-                 ("yaw", sp.yaw_rad), ("yaw_rate", sp.yaw_rate_radps)]
-        used = [(n, v) for n, v in named if v is not None]
-        if not used:
-            return "setpoint rejected: it commands nothing"
-        for n, v in used:
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                return f"setpoint rejected: {n} is not a finite number ({v!r})"
-        return ""
-
-    def _check_limits(self, sp: Setpoint, ned: _NedSetpoint) -> str:
-        """Why a setpoint of finite values (as sent, and in NED) is beyond a limit, or ''."""
-        pv = self.params.values()
-        vx, vy, vz = (0.0 if v is None else v for v in sp.velocity_mps)
-        vmax = pv["MPC_XY_VEL_MAX"]
-        if math.hypot(vx, vy) > vmax:
-            return f"setpoint rejected: horizontal speed {math.hypot(vx, vy):.2f} m/s > MPC_XY_VEL_MAX {vmax:g}"
-        if -vz > pv["MPC_Z_VEL_MAX_UP"]:
-            return f"setpoint rejected: climb rate {-vz:.2f} m/s > MPC_Z_VEL_MAX_UP {pv['MPC_Z_VEL_MAX_UP']:g}"
-        if vz > pv["MPC_Z_VEL_MAX_DN"]:
-            return f"setpoint rejected: descent rate {vz:.2f} m/s > MPC_Z_VEL_MAX_DN {pv['MPC_Z_VEL_MAX_DN']:g}"
-        if sp.yaw_rate_radps is not None and abs(sp.yaw_rate_radps) > pv.yaw_rate_max_radps:
-            return (f"setpoint rejected: yaw rate {math.degrees(abs(sp.yaw_rate_radps)):.0f} deg/s"
-                    f" > MC_YAWRATE_MAX {pv['MC_YAWRATE_MAX']:g}")
-        if any(v is not None for v in sp.position_m):
-            n, e, z = ned.position_m
-            if math.hypot(n or 0.0, e or 0.0) > pv["MQ_POS_MAX"]:
-                return f"setpoint rejected: position {math.hypot(n or 0.0, e or 0.0):.0f} m from home > MQ_POS_MAX {pv['MQ_POS_MAX']:g}"
-            if z is not None and -z > pv["MQ_ALT_MAX"]:
-                return f"setpoint rejected: altitude {-z:.1f} m > MQ_ALT_MAX {pv['MQ_ALT_MAX']:g}"
-            if z is not None and z > 0.0:
-                return f"setpoint rejected: z = {z:.2f} m is below the ground (NED, z down)"
-        return ""
-
-    @staticmethod
-    def _to_ned(sp: Setpoint, est: Estimate) -> _NedSetpoint:
-        if sp.frame is SetpointFrame.LOCAL_NED:
-            return _NedSetpoint(sp.position_m, sp.velocity_mps, sp.yaw_rad, sp.yaw_rate_radps, sp)
-        # BODY_NED: axes yawed with the vehicle at receipt; positions are offsets
-        c, s = math.cos(est.yaw), math.sin(est.yaw)
-
-        def rot(a, b):
-            if a is None and b is None:
-                return None, None
-            a0, b0 = a or 0.0, b or 0.0
-            return c * a0 - s * b0, s * a0 + c * b0
-
-        pn, pe = rot(sp.position_m[0], sp.position_m[1])
-        if pn is not None:
-            pn, pe = est.x + pn, est.y + pe
-        pz = None if sp.position_m[2] is None else est.z + sp.position_m[2]
-        vn, ve = rot(sp.velocity_mps[0], sp.velocity_mps[1])
-        yaw = None if sp.yaw_rad is None else wrap_pi(est.yaw + sp.yaw_rad)
-        return _NedSetpoint((pn, pe, pz), (vn, ve, sp.velocity_mps[2]), yaw, sp.yaw_rate_radps, sp)
-
     def _stream_ok(self, now: float, pv: ParamValues) -> bool:
         return now - self._setpoint_time_s <= min(_OFFBOARD_STREAM_MAX_AGE_S, pv["COM_OF_LOSS_T"])
-
-    @property
-    def quiescent(self) -> bool:
-        """True when update() changes nothing for as long as the vehicle stays on the
-        ground (z above -_TAKEOFF_DETECT_ALT_M) and no command arrives: disarmed,
-        landed, and not in OFFBOARD (whose stream timeout is a timer). A swarm skips
-        such vehicles' modes, which is what makes a thousand idle vehicles cheap."""
-        return (self._initialized and not self.armed and self.landed
-                and self.mode is not FlightMode.OFFBOARD and self.landed_state is LandedState.ON_GROUND)
 
     # ---------------------------------------------------------------- transitions
 
@@ -243,12 +195,18 @@ class FlightModes:
         """The last accepted external setpoint, as it was sent."""
         return None if self._setpoint is None else self._setpoint.original
 
+    def _set_z_ref(self, z: float) -> None:
+        self.z_ref = self._z_ref_set = z
+
+    def _set_yaw_ref(self, yaw: float) -> None:
+        self.yaw_ref = self._yaw_ref_set = yaw
+
     def _arm(self, now: float, est: Estimate) -> None:
         self.armed = True
         self._armed_since_s = now
         self._took_off_since_arming = False
         self._capture_hold(est)
-        self._z_ref = est.z
+        self._set_z_ref(est.z)
         self.notify(now, Severity.INFO, "Armed")
 
     def _disarm(self, now: float, why: str) -> None:
@@ -257,7 +215,7 @@ class FlightModes:
 
     def _capture_hold(self, est: Estimate) -> None:
         self._hold_n, self._hold_e, self._hold_z = est.x, est.y, est.z
-        self._yaw_ref = est.yaw
+        self._set_yaw_ref(est.yaw)
 
     def _enter(self, mode: FlightMode, now: float, est: Estimate) -> None:
         previous = self.mode
@@ -265,53 +223,85 @@ class FlightModes:
         if mode in (FlightMode.HOLD, FlightMode.POSCTL, FlightMode.TAKEOFF, FlightMode.LAND):
             self._capture_hold(est)
             if self.landed:
-                self._z_ref = est.z
+                self._set_z_ref(est.z)
         if mode is FlightMode.RTL:
             # PX4: return at RTL_RETURN_ALT, or higher if already higher
-            self._rtl_phase = "climb"
+            self._rtl_phase = RtlPhase.CLIMB
             self._rtl_z = min(-self.params.values()["RTL_RETURN_ALT"], est.z)
-            self._yaw_ref = est.yaw
+            self._set_yaw_ref(est.yaw)
             if self.landed:
-                self._z_ref = est.z
+                self._set_z_ref(est.z)
         if previous is not mode:
             self.notify(now, Severity.INFO, f"Mode {mode.name}")
 
-    # ---------------------------------------------------------------- per control step
+    def _refresh_offboard_holds(self, est: Estimate) -> None:
+        """What an axis holds when a later setpoint leaves it out: where the vehicle is
+        on a velocity-commanded axis, the reference on a velocity-commanded altitude."""
+        sp, g = self._setpoint, self.guidance
+        if sp is None or self.mode is not FlightMode.OFFBOARD or not g.flying:
+            return
+        pn, pe, _ = sp.position_m
+        vn, ve, _ = sp.velocity_mps
+        if pn is None and vn is not None:
+            self._hold_n = est.x
+        if pe is None and ve is not None:
+            self._hold_e = est.y
+        if g.z_law == ZLaw.VELOCITY:
+            self._hold_z = self.z_ref
+
+    # ---------------------------------------------------------------- decisions
 
     def update(self, now: float, est: Estimate, dt: float) -> Reference | None:
+        """One control step of a solo vehicle: decide if due, then shape the reference.
+        Returns the controller's reference, or None when the rotors should idle
+        (armed on the ground) or stop (disarmed)."""
+        if self.dirty or wake(self.watch, self.guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
+                              self.z_ref):
+            self.decide(now, est, self.z_ref, self.yaw_ref)
+        ref, self.z_ref, self.yaw_ref = shape_reference(self.guidance, self.z_ref, self.yaw_ref, est.z, est.yaw, dt)
+        return ref if self.armed and self.guidance.flying else None
+
+    def decide(self, now: float, est: Estimate, z_ref: float, yaw_ref: float) -> None:
+        """Decide now: transitions, then the guidance and the watch until the next
+        decision. ``z_ref`` and ``yaw_ref`` are the shaper's values now; the
+        (possibly changed) values are left in ``self.z_ref`` and ``self.yaw_ref``."""
+        self.dirty = False
+        self.z_ref = z_ref if self._z_ref_set is None else self._z_ref_set
+        self.yaw_ref = yaw_ref if self._yaw_ref_set is None else self._yaw_ref_set
         pv = self.params.values()
         if not self._initialized:
             self._capture_hold(est)
-            self._z_ref = est.z
+            self._set_z_ref(est.z)
             self._initialized = True
+        self._refresh_offboard_holds(est)
         self._detect_landing(now, est, pv)
         if self.mode is FlightMode.OFFBOARD and now - self._setpoint_time_s > pv["COM_OF_LOSS_T"]:
             self._enter(FlightMode.HOLD, now, est)
             self.notify(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
-        if not self.armed:
+        if self.armed:
+            self._transitions(now, est)
+            self.guidance = self._guidance(est, pv)
+            self.landed_state = self._landed_state()
+        else:
+            self.guidance = Guidance(flying=False)
             self.landed_state = LandedState.ON_GROUND if self.landed else LandedState.IN_AIR
-            return None
-        ref = self._reference(now, est, dt, pv)
-        self.landed_state = self._landed_state()
-        return ref
+        self.watch = self._watch(pv, est)
+        self._z_ref_set = self._yaw_ref_set = None
 
     def _detect_landing(self, now: float, est: Estimate, pv: ParamValues) -> None:
-        on_ground = est.z >= -_GROUND_TOL_M and abs(est.vz) < _LANDED_SPEED_MPS
         if self.landed:
-            if est.z < -_TAKEOFF_DETECT_ALT_M:
+            if est.z < -TAKEOFF_DETECT_ALT_M:
                 self.landed = False
                 self._landed_since_s = None
                 if self.armed:
                     self._took_off_since_arming = True
                     self.notify(now, Severity.INFO, "Takeoff detected")
             elif self.armed:
-                delay = pv["COM_DISARM_LAND"] if self._took_off_since_arming else pv["COM_DISARM_PRFLT"]
-                landed_at = now if self._landed_since_s is None else self._landed_since_s
-                since = max(landed_at, self._armed_since_s)
-                if delay >= 0.0 and now - since >= delay:
+                delay = self._auto_disarm_delay_s(pv)
+                if delay >= 0.0 and now - self._auto_disarm_since_s(now) >= delay:
                     self._disarm(now, "Disarmed by auto disarm on the ground")
             return
-        if on_ground:
+        if on_ground(est.z, est.vz):
             if self._landed_since_s is None:
                 self._landed_since_s = now
             if now - self._landed_since_s >= _LANDED_TIME_S:
@@ -322,123 +312,123 @@ class FlightModes:
         else:
             self._landed_since_s = None
 
+    def _auto_disarm_delay_s(self, pv: ParamValues) -> float:
+        return pv["COM_DISARM_LAND"] if self._took_off_since_arming else pv["COM_DISARM_PRFLT"]
+
+    def _auto_disarm_since_s(self, now: float) -> float:
+        landed_at = now if self._landed_since_s is None else self._landed_since_s
+        return max(landed_at, self._armed_since_s)
+
+    def _transitions(self, now: float, est: Estimate) -> None:
+        """The mode's own ends: takeoff reached, RTL's climb done, home reached."""
+        if self.mode is FlightMode.TAKEOFF:
+            target = -self._takeoff_alt_m
+            if -est.z >= self._takeoff_alt_m - _TAKEOFF_DONE_ALT_TOL_M and \
+                    abs(self.z_ref - target) < _TAKEOFF_DONE_REF_TOL_M:
+                self._enter(FlightMode.HOLD, now, est)
+                self._hold_z = target
+        elif self.mode is FlightMode.RTL and not self.landed:
+            if self._rtl_phase is RtlPhase.CLIMB and est.z <= self._rtl_z + _RTL_CLIMB_TOL_M:
+                self._rtl_phase = RtlPhase.RETURN
+                self.notify(now, Severity.INFO, "RTL: returning home")
+            if self._rtl_phase is RtlPhase.RETURN and math.hypot(est.x, est.y) < _RTL_HOME_RADIUS_M \
+                    and math.hypot(est.vx, est.vy) < _RTL_HOME_SPEED_MPS:
+                self._rtl_phase = RtlPhase.LAND
+                self._hold_n, self._hold_e = 0.0, 0.0
+                self.notify(now, Severity.INFO, "RTL: landing at home")
+
     def _landed_state(self) -> LandedState:
         if self.landed:
             return LandedState.ON_GROUND
         if self.mode is FlightMode.TAKEOFF:
             return LandedState.TAKEOFF
-        if self.mode is FlightMode.LAND or (self.mode is FlightMode.RTL and self._rtl_phase == "land"):
+        if self.mode is FlightMode.LAND or (self.mode is FlightMode.RTL and self._rtl_phase is RtlPhase.LAND):
             return LandedState.LANDING
         return LandedState.IN_AIR
 
-    # -- reference shaping: the controller tracks these --
+    def _watch(self, pv: ParamValues, est: Estimate) -> Watch:
+        """What calls for the next decision, given the state just decided."""
+        timers = [math.inf]
+        if self.mode is FlightMode.OFFBOARD:
+            timers.append(self._setpoint_time_s + pv["COM_OF_LOSS_T"])
+        if self.landed and self.armed and self._auto_disarm_delay_s(pv) >= 0.0:
+            timers.append(self._auto_disarm_since_s(math.inf) + self._auto_disarm_delay_s(pv))
+        if not self.landed and self._landed_since_s is not None:
+            timers.append(self._landed_since_s + _LANDED_TIME_S)
+        at_s = min(timers)
+        ground = dict(ground_change=not self.landed, ground_seen=self._landed_since_s is not None)
+        if self.landed:                                  # takeoff detection
+            return Watch(at_s=at_s, z_at_most_m=math.nextafter(-TAKEOFF_DETECT_ALT_M, -math.inf), **ground)
+        if self.armed and self.mode is FlightMode.TAKEOFF:
+            return Watch(at_s=at_s, z_at_most_m=-(self._takeoff_alt_m - _TAKEOFF_DONE_ALT_TOL_M),
+                         z_ref_within_m=_TAKEOFF_DONE_REF_TOL_M, **ground)
+        if self.armed and self.mode is FlightMode.RTL and self._rtl_phase is RtlPhase.CLIMB:
+            return Watch(at_s=at_s, z_at_most_m=self._rtl_z + _RTL_CLIMB_TOL_M, **ground)
+        if self.armed and self.mode is FlightMode.RTL and self._rtl_phase is RtlPhase.RETURN:
+            return Watch(at_s=at_s, near_radius_m=_RTL_HOME_RADIUS_M, near_speed_mps=_RTL_HOME_SPEED_MPS, **ground)
+        return Watch(at_s=at_s, **ground)
 
-    def _ramp_z(self, target_z: float, up_mps: float, down_mps: float, dt: float, gain: float) -> float:
-        """Move the altitude reference towards target_z at a limited, smoothly ending rate."""
-        err = target_z - self._z_ref
-        rate = gain * err
-        rate = max(-up_mps, min(down_mps, rate))
-        self._z_ref += rate * dt
-        return rate
+    # -- guidance: what the reference does until the next decision --
 
-    def _slew_yaw(self, target: float, rate_max: float, dt: float) -> float:
-        err = wrap_pi(target - self._yaw_ref)
-        step = max(-rate_max * dt, min(rate_max * dt, err))
-        self._yaw_ref = wrap_pi(self._yaw_ref + step)
-        return step / dt
-
-    def _reference(self, now: float, est: Estimate, dt: float, pv: ParamValues) -> Reference | None:
+    def _guidance(self, est: Estimate, pv: ParamValues) -> Guidance:
         mode = self.mode
         up, dn, kz = pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"], pv["MQ_Z_P"]
         cruise = pv["MPC_XY_CRUISE"]
-        yaw_auto = pv.yaw_rate_auto_radps
+        hold = dict(pos_n_m=self._hold_n, pos_e_m=self._hold_e, speed_max_mps=cruise, yaw_law=YawLaw.HOLD)
         if mode is FlightMode.TAKEOFF:
-            target = -self._takeoff_alt_m
-            vz = self._ramp_z(target, pv["MPC_TKO_SPEED"], dn, dt, kz)
-            if -est.z >= self._takeoff_alt_m - 0.1 and abs(self._z_ref - target) < 0.05:
-                self._enter(FlightMode.HOLD, now, est)
-                self._hold_z = target
-            return Reference(z_ref=self._z_ref, vz_ref=vz, pos_n=self._hold_n, pos_e=self._hold_e,
-                             yaw_ref=self._yaw_ref, speed_max=cruise)
+            return Guidance(True, ZLaw.RAMP, -self._takeoff_alt_m, pv["MPC_TKO_SPEED"], dn, kz, **hold)
         if self.landed and mode is not FlightMode.OFFBOARD:
-            self._z_ref = est.z
-            return None                                  # idle on the ground
+            return Guidance(flying=False)                # idle on the ground
         if mode in (FlightMode.HOLD, FlightMode.POSCTL):
-            vz = self._ramp_z(self._hold_z, up, dn, dt, kz)
-            return Reference(z_ref=self._z_ref, vz_ref=vz, pos_n=self._hold_n, pos_e=self._hold_e,
-                             yaw_ref=self._yaw_ref, speed_max=cruise)
+            return Guidance(True, ZLaw.RAMP, self._hold_z, up, dn, kz, **hold)
+        land = Guidance(True, ZLaw.DESCEND, vz_mps=pv["MPC_LAND_SPEED"], **hold)
         if mode is FlightMode.LAND:
-            return self._descend(dt, pv["MPC_LAND_SPEED"], cruise)
+            return land
         if mode is FlightMode.RTL:
-            return self._rtl(now, est, dt, pv)
-        return self._offboard(est, dt, pv)
+            if self._rtl_phase is RtlPhase.CLIMB:
+                return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, **hold)
+            if self._rtl_phase is RtlPhase.RETURN:
+                return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, pos_n_m=0.0, pos_e_m=0.0,
+                                speed_max_mps=cruise)
+            return land
+        return self._offboard(est, pv)
 
-    def _descend(self, dt: float, speed: float, cruise: float) -> Reference:
-        self._z_ref = min(self._z_ref + speed * dt, _Z_REF_BELOW_GROUND_M)
-        return Reference(z_ref=self._z_ref, vz_ref=speed, pos_n=self._hold_n, pos_e=self._hold_e,
-                         yaw_ref=self._yaw_ref, speed_max=cruise)
-
-    def _rtl(self, now: float, est: Estimate, dt: float, pv: ParamValues) -> Reference:
-        up, dn, kz, cruise = pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"], pv["MQ_Z_P"], pv["MPC_XY_CRUISE"]
-        return_z = self._rtl_z
-        if self._rtl_phase == "climb":
-            vz = self._ramp_z(return_z, up, dn, dt, kz)
-            if est.z <= return_z + 0.2:
-                self._rtl_phase = "return"
-                self.notify(now, Severity.INFO, "RTL: returning home")
-            return Reference(z_ref=self._z_ref, vz_ref=vz, pos_n=self._hold_n, pos_e=self._hold_e,
-                             yaw_ref=self._yaw_ref, speed_max=cruise)
-        if self._rtl_phase == "return":
-            vz = self._ramp_z(return_z, up, dn, dt, kz)
-            if math.hypot(est.x, est.y) < 0.3 and math.hypot(est.vx, est.vy) < 0.3:
-                self._rtl_phase = "land"
-                self._hold_n, self._hold_e = 0.0, 0.0
-                self.notify(now, Severity.INFO, "RTL: landing at home")
-            return Reference(z_ref=self._z_ref, vz_ref=vz, pos_n=0.0, pos_e=0.0,
-                             yaw_ref=self._yaw_ref, speed_max=cruise)
-        return self._descend(dt, pv["MPC_LAND_SPEED"], cruise)
-
-    def _offboard(self, est: Estimate, dt: float, pv: ParamValues) -> Reference | None:
+    def _offboard(self, est: Estimate, pv: ParamValues) -> Guidance:
         sp = self._setpoint
         assert sp is not None                        # OFFBOARD is entered only with a stream
         pn, pe, pz = sp.position_m
         vn, ve, vz = sp.velocity_mps
         # on the ground, OFFBOARD idles until the setpoint asks to climb
-        if self.landed and not ((pz is not None and pz < -_TAKEOFF_DETECT_ALT_M) or (vz is not None and vz < -0.1)):
-            self._z_ref = est.z
+        if self.landed and not ((pz is not None and pz < -TAKEOFF_DETECT_ALT_M) or (vz is not None and vz < -0.1)):
+            self._set_z_ref(est.z)
             self._capture_hold(est)
-            return None
+            return Guidance(flying=False)
         up, dn, kz = pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"], pv["MQ_Z_P"]
         # vertical
         if pz is not None:
-            vz_ref = self._ramp_z(pz, up, dn, dt, kz) + (vz or 0.0)
+            vertical = dict(z_law=ZLaw.RAMP, z_target_m=pz, vz_ff_mps=vz or 0.0)
             self._hold_z = pz
         elif vz is not None:
-            self._z_ref = min(max(self._z_ref + vz * dt, est.z - _Z_REF_LEAD_MAX_M), est.z + _Z_REF_LEAD_MAX_M)
-            self._z_ref = min(self._z_ref, _Z_REF_BELOW_GROUND_M)
-            self._hold_z = self._z_ref
-            vz_ref = vz
+            vertical = dict(z_law=ZLaw.VELOCITY, vz_mps=vz)
         else:
-            vz_ref = self._ramp_z(self._hold_z, up, dn, dt, kz)
+            vertical = dict(z_law=ZLaw.RAMP, z_target_m=self._hold_z)
         # horizontal, per axis: position, else velocity, else hold
         if pn is None and vn is None:
             pn = self._hold_n
-        else:
-            self._hold_n = est.x if pn is None else pn
+        elif pn is not None:
+            self._hold_n = pn
         if pe is None and ve is None:
             pe = self._hold_e
-        else:
-            self._hold_e = est.y if pe is None else pe
+        elif pe is not None:
+            self._hold_e = pe
         # yaw
         if sp.yaw_rad is not None:
-            yaw_rate = self._slew_yaw(sp.yaw_rad, pv.yaw_rate_auto_radps, dt)
+            yaw = dict(yaw_law=YawLaw.SLEW, yaw_target_rad=sp.yaw_rad, yaw_rate_radps=pv.yaw_rate_auto_radps)
         elif sp.yaw_rate_radps is not None:
-            yaw_rate = sp.yaw_rate_radps
-            lead = wrap_pi(self._yaw_ref + yaw_rate * dt - est.yaw)
-            lead = max(-_YAW_REF_LEAD_MAX_RAD, min(_YAW_REF_LEAD_MAX_RAD, lead))
-            self._yaw_ref = wrap_pi(est.yaw + lead)
+            yaw = dict(yaw_law=YawLaw.RATE, yaw_rate_radps=sp.yaw_rate_radps)
         else:
-            yaw_rate = 0.0
-        return Reference(z_ref=self._z_ref, vz_ref=vz_ref, vel_n=vn or 0.0, vel_e=ve or 0.0,
-                         pos_n=math.nan if pn is None else pn, pos_e=math.nan if pe is None else pe,
-                         yaw_ref=self._yaw_ref, yaw_rate_ref=yaw_rate, speed_max=pv["MPC_XY_VEL_MAX"])
+            yaw = dict(yaw_law=YawLaw.HOLD)
+        return Guidance(True, z_up_mps=up, z_down_mps=dn, z_gain=kz,
+                        pos_n_m=math.nan if pn is None else pn, pos_e_m=math.nan if pe is None else pe,
+                        vel_n_mps=vn or 0.0, vel_e_mps=ve or 0.0, speed_max_mps=pv["MPC_XY_VEL_MAX"],
+                        **vertical, **yaw)

@@ -11,6 +11,7 @@ checked against their range when set; the controller reads them through
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
@@ -96,6 +97,7 @@ class ParameterStore:
     def __init__(self, overrides: dict[str, float] | None = None) -> None:
         self._values = {p.name: p.default for p in PARAMS}
         self._frozen: ParamValues | None = None
+        self._listeners: list[Callable[[str], None]] = []
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
@@ -136,7 +138,13 @@ class ParameterStore:
             raise ParameterError(f"{name}: {value:g} is outside [{p.minimum:g}, {p.maximum:g}] {p.unit}")
         self._values[name] = value
         self._frozen = None
+        for listener in self._listeners:
+            listener(name)
         return value
+
+    def subscribe(self, listener: Callable[[str], None]) -> None:
+        """Call listener(name) after every accepted set (the modes re-decide on it)."""
+        self._listeners.append(listener)
 
     def values(self) -> ParamValues:
         if self._frozen is None:

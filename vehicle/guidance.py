@@ -1,0 +1,123 @@
+"""Reference shaping between a flight mode's decisions: pure, for floats or arrays.
+
+A flight mode decides rarely -- on a command, a setpoint, a timer, or when a
+watched condition comes true -- and each decision is a :class:`Guidance` (what
+the controller's reference does until the next decision) and a :class:`Watch`
+(what would make the mode decide again). Every control step,
+:func:`shape_reference` moves the altitude and yaw references as the guidance
+says, and :func:`wake` tells which vehicles' modes must decide again. Both take
+the math namespace (:mod:`vehicle.mathns`), so a swarm runs them over arrays
+for all its vehicles at once and calls into per-vehicle mode logic only for
+the few that woke.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+from vehicle.control import Reference, wrap_pi
+from vehicle.mathns import SCALAR
+
+# Velocity commands move the altitude reference; it never runs further than
+# this from the vehicle (no wind-up against a limit).
+Z_REF_LEAD_MAX_M = 1.0
+# Descending references stop this far below the ground (the ground stops the vehicle).
+Z_REF_BELOW_GROUND_M = 0.3
+YAW_REF_LEAD_MAX_RAD = 0.5
+# On the ground: the skids this close to the ground and this slow.
+GROUND_TOL_M = 0.01
+LANDED_SPEED_MPS = 0.15
+
+
+class ZLaw(enum.IntEnum):
+    RAMP = 0        # towards z_target_m at a limited, smoothly ending rate (+ vz_ff_mps)
+    DESCEND = 1     # down at vz_mps, ending Z_REF_BELOW_GROUND_M below the ground
+    VELOCITY = 2    # at vz_mps, never more than Z_REF_LEAD_MAX_M from the vehicle
+
+
+class YawLaw(enum.IntEnum):
+    HOLD = 0        # keep the yaw reference
+    SLEW = 1        # towards yaw_target_rad at up to yaw_rate_radps
+    RATE = 2        # turn at yaw_rate_radps, never more than YAW_REF_LEAD_MAX_RAD ahead
+
+
+@dataclass(frozen=True, slots=True)
+class Guidance:
+    """What the reference does until the mode decides again. NaN position: that
+    axis follows its velocity. ``flying`` False: the rotors idle (or stop, when
+    disarmed) and the altitude reference follows the vehicle."""
+
+    flying: bool = False
+    z_law: int = ZLaw.RAMP
+    z_target_m: float = 0.0
+    z_up_mps: float = 0.0
+    z_down_mps: float = 0.0
+    z_gain: float = 0.0
+    vz_mps: float = 0.0
+    vz_ff_mps: float = 0.0
+    pos_n_m: float = math.nan
+    pos_e_m: float = math.nan
+    vel_n_mps: float = 0.0
+    vel_e_mps: float = 0.0
+    speed_max_mps: float = 12.0
+    yaw_law: int = YawLaw.HOLD
+    yaw_target_rad: float = 0.0
+    yaw_rate_radps: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Watch:
+    """What makes a mode decide again (any of them). Disabled by its default."""
+
+    at_s: float = math.inf                 # a timer
+    z_at_most_m: float = -math.inf         # NED z <= this (higher than an altitude) ...
+    z_ref_within_m: float = math.inf       # ... and |z_ref - z_target| below this
+    near_radius_m: float = 0.0             # within this of (pos_n, pos_e) ...
+    near_speed_mps: float = 0.0            # ... and slower than this horizontally
+    ground_change: bool = False            # on-the-ground differs from ground_seen
+    ground_seen: bool = False
+
+
+def on_ground(z_d_m, vz_d_mps, ns=SCALAR):
+    """The skids on the ground and still (the landing detector's raw condition)."""
+    return (z_d_m >= -GROUND_TOL_M) & (abs(vz_d_mps) < LANDED_SPEED_MPS)
+
+
+def shape_reference(g: Guidance, z_ref, yaw_ref, z_d_m, yaw_rad, dt_s: float, ns=SCALAR):
+    """One control step of reference shaping: (Reference, new z_ref, new yaw_ref)."""
+    # altitude
+    ramp_rate = ns.clip(g.z_gain * (g.z_target_m - z_ref), -g.z_up_mps, g.z_down_mps)
+    z_ramp = z_ref + ramp_rate * dt_s
+    z_descend = ns.minimum(z_ref + g.vz_mps * dt_s, Z_REF_BELOW_GROUND_M)
+    z_velocity = ns.minimum(ns.clip(z_ref + g.vz_mps * dt_s, z_d_m - Z_REF_LEAD_MAX_M, z_d_m + Z_REF_LEAD_MAX_M),
+                            Z_REF_BELOW_GROUND_M)
+    ramp = g.z_law == ZLaw.RAMP
+    z_new = ns.where(ramp, z_ramp, ns.where(g.z_law == ZLaw.DESCEND, z_descend, z_velocity))
+    z_new = ns.where(g.flying, z_new, z_d_m)
+    vz_ref = ns.where(ramp, ramp_rate + g.vz_ff_mps, g.vz_mps)
+    # yaw
+    step_max = g.yaw_rate_radps * dt_s
+    slew_step = ns.clip(wrap_pi(g.yaw_target_rad - yaw_ref), -abs(step_max), abs(step_max))
+    yaw_slew = wrap_pi(yaw_ref + slew_step)
+    lead = ns.clip(wrap_pi(yaw_ref + step_max - yaw_rad), -YAW_REF_LEAD_MAX_RAD, YAW_REF_LEAD_MAX_RAD)
+    yaw_turn = wrap_pi(yaw_rad + lead)
+    slew = g.yaw_law == YawLaw.SLEW
+    turn = g.yaw_law == YawLaw.RATE
+    yaw_new = ns.where(slew, yaw_slew, ns.where(turn, yaw_turn, yaw_ref))
+    yaw_rate_ref = ns.where(slew, slew_step / dt_s, ns.where(turn, g.yaw_rate_radps, 0.0))
+    ref = Reference(z_ref=z_new, vz_ref=vz_ref, vel_n=g.vel_n_mps, vel_e=g.vel_e_mps, pos_n=g.pos_n_m,
+                    pos_e=g.pos_e_m, yaw_ref=yaw_new, yaw_rate_ref=yaw_rate_ref, speed_max=g.speed_max_mps)
+    return ref, z_new, yaw_new
+
+
+def wake(w: Watch, g: Guidance, now_s: float, x_n_m, y_e_m, z_d_m, vx_n_mps, vy_e_mps, vz_d_mps, z_ref,
+         ns=SCALAR):
+    """Whether the mode must decide again now (a bool, or one per vehicle)."""
+    timer = now_s >= w.at_s
+    altitude = (z_d_m <= w.z_at_most_m) & (abs(z_ref - g.z_target_m) < w.z_ref_within_m)
+    near = (ns.hypot(x_n_m - g.pos_n_m, y_e_m - g.pos_e_m) < w.near_radius_m) \
+        & (ns.hypot(vx_n_mps, vy_e_mps) < w.near_speed_mps)
+    ground = w.ground_change & (on_ground(z_d_m, vz_d_mps, ns) != w.ground_seen)
+    return timer | altitude | near | ground
