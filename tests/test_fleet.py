@@ -136,3 +136,12 @@ def test_fleet_arguments_are_checked():
 def test_the_state_is_one_array_per_variable():
     fleet = Fleet(5)
     assert len(fleet.state) == 17 and all(isinstance(a, np.ndarray) and a.shape == (5,) for a in fleet.state)
+
+
+def test_the_swarm_benchmark_reports_every_size_beside_the_single_vehicle():
+    from vehicle.bench import bench_swarm
+
+    result = bench_swarm(sizes=(1, 3), repeats=1)
+    assert [row["n"] for row in result["swarm"]] == [1, 3]
+    assert result["single_vehicle_step_us"] > 0.0
+    assert all(row["vehicle_step_us"] > 0.0 and row["realtime_factor"] > 0.0 for row in result["swarm"])

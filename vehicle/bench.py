@@ -26,10 +26,7 @@ def _median_us(fn, n: int, repeats: int) -> float:
 
 def bench_core(n: int = 2000, repeats: int = 15) -> dict[str, float]:
     """Costs on the full plant with motors, hovering under closed-loop control."""
-    v = Vehicle()
-    v.submit(Arm())
-    v.submit(Takeoff(altitude_m=5.0))
-    v.run_for(8.0)                        # airborne, steady: a representative state
+    v = _flying_vehicle()                 # airborne, steady: a representative state
     plant = v.plant
     physics_us = _median_us(lambda: plant.step(plant.inputs), n, repeats)
     ctrl = Controller(v.airframe)
@@ -48,3 +45,35 @@ def bench_core(n: int = 2000, repeats: int = 15) -> dict[str, float]:
         "control_rate_hz": 1.0 / v.control_dt_s,
         "realtime_factor": v.dt_s * 1e6 / vehicle_step_us,
     }
+
+
+SWARM_SIZES = (1, 10, 100, 1000, 10_000)
+
+
+def bench_swarm(sizes: tuple[int, ...] = SWARM_SIZES, repeats: int = 5) -> dict:
+    """Cost per vehicle-step of a fleet of n flying vehicles (physics at its rate,
+    controller, guidance and mode decisions amortized), the same quantity as the
+    solo vehicle_step_us, measured in the same run; and each batch's real-time factor."""
+    from vehicle.fleet import Fleet
+
+    single = _median_us(_flying_vehicle().step, 2000, 15)
+    rows = []
+    for n in sizes:
+        fleet = Fleet(n)
+        for v in fleet.vehicles:
+            v.submit(Arm())
+            v.submit(Takeoff(altitude_m=5.0))
+        fleet.run_for(1.0)                      # climbing: the controller and the guidance at work
+        k = fleet.steps_per_control
+        steps = max(8 * k, min(2000, 200_000 // n) // k * k)    # whole control periods
+        step_us = _median_us(fleet.step, steps, repeats)
+        rows.append({"n": n, "vehicle_step_us": step_us / n, "realtime_factor": fleet.dt_s * 1e6 / step_us})
+    return {"single_vehicle_step_us": single, "swarm": rows}
+
+
+def _flying_vehicle() -> Vehicle:
+    v = Vehicle()
+    v.submit(Arm())
+    v.submit(Takeoff(altitude_m=5.0))
+    v.run_for(8.0)
+    return v

@@ -13,10 +13,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runtime", action="store_true",
                    help="also run the real-time loop with MAVLink: CPU share, pacing drift, setpoint latency")
     p.add_argument("--runtime-seconds", type=float, default=20.0, help="wall seconds for --runtime (default 20)")
+    p.add_argument("--swarm", action="store_true",
+                   help="the batched core instead: cost per vehicle-step and real-time factor for "
+                        "N = 1, 10, 100, 1000, 10000 flying vehicles, beside the single vehicle's")
     p.set_defaults(func=run_bench_command)
 
 
 def run_bench_command(args: argparse.Namespace) -> int:
+    if args.swarm:
+        return _swarm(args)
     from vehicle.bench import bench_core
 
     result = bench_core()
@@ -39,4 +44,21 @@ def run_bench_command(args: argparse.Namespace) -> int:
                        ("setpoint_latency_control_steps", "setpoint applied after (control steps, max)")):
         if key in result:
             print(f"{label}: {result[key]:.3f}")
+    return 0
+
+
+def _swarm(args: argparse.Namespace) -> int:
+    from vehicle.bench import bench_swarm
+
+    result = bench_swarm()
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    single = result["single_vehicle_step_us"]
+    print(f"single vehicle step (mavquad run's core):  {single:.2f} us")
+    print("swarm of N flying vehicles, per vehicle-step (physics @ 1 kHz, controller, guidance, modes):")
+    print(f"  {'N':>6}  {'us/vehicle-step':>15}  {'x cheaper':>9}  {'real-time factor':>16}")
+    for row in result["swarm"]:
+        print(f"  {row['n']:>6}  {row['vehicle_step_us']:>15.3f}  {single / row['vehicle_step_us']:>9.1f}"
+              f"  {row['realtime_factor']:>16.2f}")
     return 0
