@@ -50,7 +50,29 @@ def _fly_side_by_side(fleet: Fleet, k: int, solo: Vehicle, seconds: float) -> fl
         if step % 100 == 0:
             a, b = fleet.vehicle(k).state()[:3], solo.plant.state[:3]
             worst = max(worst, max(abs(x - y) for x, y in zip(a, b)))
+        if step % 5000 == 2500:
+            _assert_same_snapshot(fleet.vehicle(k).snapshot(), solo.snapshot())
     return worst
+
+
+def _numbers(value):
+    if isinstance(value, (int, float)):
+        return [float(value)]
+    if isinstance(value, tuple):
+        return [x for v in value for x in _numbers(v)]
+    return []
+
+
+def _assert_same_snapshot(a, b):
+    """Every field the bridges serialize: the same, numbers within the tolerance."""
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if dataclasses.is_dataclass(x):
+            _assert_same_snapshot(x, y)
+        elif _numbers(x):
+            assert _numbers(x) == pytest.approx(_numbers(y), abs=1e-9), f.name
+        else:
+            assert x == y, f.name
 
 
 def test_vehicle_k_of_a_swarm_follows_its_solo_twin_for_60_s(capsys):

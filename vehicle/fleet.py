@@ -40,7 +40,6 @@ from vehicle.dynamics import (
     PlantParams,
     euler_from_quaternion,
     ground_contact,
-    in_ground_contact,
     normalize_quaternion,
     plant_derivative,
     rk4_step,
@@ -227,9 +226,24 @@ class Fleet:
     # ---- per-vehicle reads ----
 
     def state_matrix(self) -> np.ndarray:
-        """The plant state as a (17, N) array, built once per step for the readers."""
+        """The plant state as a (17, N) array (the first rows of the readout)."""
+        return self.readout()[:PlantIndex.SIZE]
+
+    def readout(self) -> np.ndarray:
+        """What snapshots read, as one (rows, N) array built once per step for all
+        vehicles (rows: :data:`READOUT`): telemetry of a thousand vehicles then costs
+        one vectorized pass and a column each, not a thousand scalar derivatives."""
         if self._matrix_step != self._steps:
-            self._matrix = np.array(self.state)
+            s, v, w = self.state, self.voltages, self.wind_ned
+            d = plant_derivative(s, PlantInputs(v[0], v[1], v[2], v[3], w[0], w[1], w[2]), self.plant_params)
+            I = PlantIndex
+            held = (s[I.Z] >= 0.0) & (s[I.VZ] >= 0.0) & (d[I.VZ] >= 0.0)     # in_ground_contact, elementwise
+            accel = [np.where(held, 0.0, a) for a in d[I.VELOCITY]]
+            battery_v = battery_voltage_v(self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY)
+            remaining = remaining_fraction(self.consumed_mah, self._capacity, ARRAY)
+            rows = [*s, *accel, *v, battery_v, self.current_a, self.consumed_mah, remaining, self.thrust_n,
+                    *self.torque_lu]
+            self._matrix = np.array(np.broadcast_arrays(*rows))
             self._matrix_step = self._steps
         assert self._matrix is not None
         return self._matrix
@@ -304,21 +318,14 @@ class FleetVehicle:
         fleet, k = self.fleet, self.index
         if self._snapshot is not None and self._snapshot_step == fleet.steps:
             return self._snapshot
-        s = self.state()
-        voltages = tuple(float(v[k]) for v in fleet.voltages)
-        wind = tuple(float(w[k]) for w in fleet.wind_ned)
-        inputs = PlantInputs(*voltages, *wind)
-        d = plant_derivative(s, inputs, self._plant_params)
-        I = PlantIndex
-        accel = (0.0, 0.0, 0.0) if in_ground_contact(s[I.Z], s[I.VZ]) and d[I.VZ] >= 0.0 else d[I.VELOCITY]
-        af = self.airframe
-        consumed, current = float(fleet.consumed_mah[k]), float(fleet.current_a[k])
-        battery = Battery(battery_voltage_v(consumed, current, af.cells, af.capacity_mah), current, consumed,
-                          remaining_fraction(consumed, af.capacity_mah))
+        col = fleet.readout()[:, k].tolist()
+        n = PlantIndex.SIZE
+        s, accel, voltages = col[:n], col[n:n + 3], col[n + 3:n + 7]
+        battery_v, current, consumed, remaining, thrust, u2, u3, u4 = col[n + 7:]
         snap = build_snapshot(
-            fleet.time_s, s, accel, voltages, af,
-            thrust_n=float(fleet.thrust_n[k]), torque_lu=tuple(float(u[k]) for u in fleet.torque_lu),
-            modes=self.modes, battery=battery, steps=fleet.steps, control_steps=fleet._control_steps,
+            fleet.time_s, s, accel, voltages, self.airframe, thrust_n=thrust, torque_lu=(u2, u3, u4),
+            modes=self.modes, battery=Battery(battery_v, current, consumed, remaining),
+            steps=fleet.steps, control_steps=fleet._control_steps,
         )
         self._snapshot, self._snapshot_step = snap, fleet.steps
         return snap

@@ -9,7 +9,6 @@ load matplotlib.
 from __future__ import annotations
 
 import argparse
-import sys
 
 from gcs_bridge.cli import bench, paper, router, run
 
