@@ -1,0 +1,1 @@
+"""Swarm placement: worker processes on this machine, or Ray actors across machines."""
