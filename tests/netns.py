@@ -132,10 +132,18 @@ class HostProcess:
         except subprocess.TimeoutExpired:
             return None
 
-    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        """SIGTERM the process group, SIGKILL it if it lingers; the exit code."""
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S, *, group: bool = True) -> int:
+        """SIGTERM the process group (or, with ``group=False``, only the process, for
+        a supervisor that stops its children in its own order), SIGKILL the group
+        if it lingers; the exit code."""
         if self.process.poll() is None:
-            _signal_group(self.process.pid, signal.SIGTERM)
+            if group:
+                _signal_group(self.process.pid, signal.SIGTERM)
+            else:
+                try:
+                    self.process.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
             if self.wait(timeout_s) is None:
                 _signal_group(self.process.pid, signal.SIGKILL)
                 self.process.wait(timeout=timeout_s)

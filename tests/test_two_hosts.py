@@ -1,5 +1,6 @@
 """Two hosts (network namespaces on a private veth /30, see netns.py): the
-ground station and the zenoh router on host A, the vehicle on host B.
+ground station and the zenoh router on host A, the vehicle on host B; and a
+Ray cluster of two nodes, its head on A, on which swarm workers spread.
 
 Everything runs in real processes inside the namespaces: `mavquad router`,
 `mavquad run`, a pymavlink ground station (two_host_gcs.py) and
@@ -12,15 +13,26 @@ the loopback tests running beside these.
 from __future__ import annotations
 
 import json
+import os
+import secrets
+import shutil
 import socket
 import sys
+import tempfile
+from pathlib import Path
 
+import pytest
+
+import netns
 from netns import two_hosts  # noqa: F401  (the fixture)
 
 START_S = 30.0          # a process prints its ready line within this
 FLIGHT_WALL_S = 90.0    # the ground station's own bound on the whole flight
 ROUTER_PORT = 7446
 GCS_PORT = 14550
+RAY_PORT = 6379         # the head's GCS port, inside host A's namespace
+RAY_START_S = 90.0      # `ray start` says "Ray runtime started" within this
+RAY_OBJECT_STORE = 80 << 20
 
 
 def python(*args: str) -> list[str]:
@@ -64,6 +76,19 @@ def test_the_hosts_reach_each_other_over_the_veth_only(two_hosts):
         s.bind(("127.0.0.1", 0))
 
 
+def test_namespaces_left_by_a_run_that_is_gone_are_removed(two_hosts):
+    dead_pid = int(Path("/proc/sys/kernel/pid_max").read_text()) + 1       # no process has it
+    stale = f"{netns.PREFIX}{dead_pid}-0-a"
+    netns._ip("netns", "add", stale)
+    try:
+        assert stale in netns.remove_stale_namespaces()
+        listing = netns._ip("netns", "list").stdout
+        assert stale not in listing
+        assert all(host.name in listing for host in two_hosts)             # a live run's stay
+    finally:
+        netns._ip("netns", "delete", stale, check=False)
+
+
 def test_ground_station_on_a_flies_the_vehicle_on_b_and_zenoh_crosses_the_router(two_hosts):
     a, b = two_hosts
     router_ep = f"tcp/{a.address}:{ROUTER_PORT}"
@@ -96,3 +121,58 @@ def test_ground_station_on_a_flies_the_vehicle_on_b_and_zenoh_crosses_the_router
 
     assert vehicle.stop() == 0, vehicle.output()
     assert router.stop() == 0, router.output()
+
+
+# ---- Ray across the two hosts -----------------------------------------------------------------
+
+
+@pytest.fixture
+def ray_two_nodes(two_hosts):
+    """A Ray head on host A and a worker node on host B (``ray start --block`` in each
+    namespace), 2 logical CPUs each, dashboard and usage stats off, token auth with
+    a token made for this test; yields (a, b, head address, env)."""
+    pytest.importorskip("ray", reason="the Ray tests need the cluster extra: pip install -e '.[cluster]'")
+    ray_cli = Path(sys.executable).with_name("ray")
+    if not ray_cli.exists():
+        pytest.skip(f"no ray command beside {sys.executable}")
+    a, b = two_hosts
+    temp_dir = tempfile.mkdtemp(prefix="mqray-")      # short: Ray's socket paths live under it
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_MODE="token",
+               RAY_AUTH_TOKEN=secrets.token_hex(32), PYTHONUNBUFFERED="1")
+    common = ["--num-cpus", "2", "--object-store-memory", str(RAY_OBJECT_STORE), "--disable-usage-stats", "--block"]
+    address = f"{a.address}:{RAY_PORT}"
+    started = []
+    try:
+        head = a.spawn([str(ray_cli), "start", "--head", "--node-ip-address", a.address, "--port", str(RAY_PORT),
+                        "--include-dashboard", "false", "--temp-dir", temp_dir, *common], env=env)
+        started.insert(0, head)
+        assert head.wait_for(lambda line: "Ray runtime started" in line, RAY_START_S), head.output()
+        node = b.spawn([str(ray_cli), "start", "--address", address, "--node-ip-address", b.address, *common], env=env)
+        started.insert(0, node)
+        assert node.wait_for(lambda line: "Ray runtime started" in line, RAY_START_S), node.output()
+        yield a, b, address, env
+    finally:
+        # the worker node first, then the head: SIGTERM to `ray start --block` alone lets
+        # it drain and stop its own processes (a signal to its whole group at once
+        # leaves the head draining towards a GCS that is already gone)
+        for ray_start in started:
+            ray_start.stop(group=False)
+        for host in (b, a):
+            host.stop_all()          # whatever is left
+        shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def test_ray_spreads_two_workers_over_the_two_hosts(ray_two_nodes):
+    a, b, address, env = ray_two_nodes
+    driver = a.run(python("tests/two_host_ray_driver.py", "--address", address, "--node-ip", a.address,
+                          "--nodes", "2", "--workers", "2", "--strategy", "SPREAD"), timeout_s=180, env=env)
+    lines = json_lines(driver.stdout)
+    assert lines and lines[-1]["ok"] is True, driver.stdout + driver.stderr
+    result = lines[-1]
+    assert result["nodes"] == sorted([a.address, b.address])
+    outcomes = result["outcomes"]
+    assert [o["status"] for o in outcomes] == ["done", "done"]
+    assert sorted(o["node_ip"] for o in outcomes) == sorted([a.address, b.address])   # one on each host
+    for o, answer in zip(outcomes, result["answers"]):
+        assert answer["worker"] == o["index"] and answer["node_ip"] == o["node_ip"] == answer["from"][0]
+        assert answer["pid"] == o["pid"] and o["result"] == {"answered": 1, "stopped": True}
