@@ -449,6 +449,7 @@ class RayConnection:
     local: bool
     _restore_env: dict[str, str | None] = field(default_factory=dict, repr=False)
     _restore_cluster_flag: bool | None = field(default=None, repr=False)
+    _restore_sigterm: Any = field(default=None, repr=False)
 
     def close(self) -> None:
         ray = _import_ray()
@@ -456,6 +457,9 @@ class RayConnection:
             if ray.is_initialized():
                 ray.shutdown()
         finally:
+            if self._restore_sigterm is not None and threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, self._restore_sigterm)   # ray.init replaced it
+                self._restore_sigterm = None
             for name, value in self._restore_env.items():
                 if value is None:
                     os.environ.pop(name, None)
@@ -501,7 +505,8 @@ def connect_ray(address: str = LOCAL, *, num_cpus: int = 2, object_store_mb: int
             # with a token in the environment it writes none to ~/.ray
             env["RAY_AUTH_TOKEN"] = secrets.token_hex(32)
     restore = {name: os.environ.get(name) for name in (*env, "RAY_AUTH_MODE")}
-    conn = RayConnection(address=address, node_ip="", local=local, _restore_env=restore)
+    conn = RayConnection(address=address, node_ip="", local=local, _restore_env=restore,
+                         _restore_sigterm=signal.getsignal(signal.SIGTERM))
     os.environ.update(env)
     try:
         kwargs: dict[str, Any] = {"log_to_driver": log_to_driver, "namespace": "mavquad"}
