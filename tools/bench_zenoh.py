@@ -129,7 +129,7 @@ def run_flight(seconds: float, mirror) -> None:
 
 
 # one vehicle instance per configuration, so they can also run side by side:
-# instance N binds MAVLink 18570+N / 14580+N, zenoh tcp/127.0.0.1:(7447+N), sysid N+1
+# instance N binds the swarm layout's MAVLink ports, zenoh tcp/127.0.0.1:(7447+N), sysid N+1
 CONFIGS = {"zenoh off": 91, "mirror, nobody subscribed": 92, "mirror, every key followed": 93}
 FOLLOWED = "mirror, every key followed"
 WARM_UP_S = 3.0

@@ -20,7 +20,7 @@ import sys
 import threading
 import time
 
-INSTANCE = 90           # ports 18660 / 14670, away from the defaults and the tests
+INSTANCE = 90           # the swarm layout's ports 15150-15152, away from the defaults and the tests
 WINDOW_S = 2.0
 
 
@@ -43,7 +43,9 @@ def _send_setpoint(conn, vx: float) -> None:
 
 
 def bench_cpu_and_drift(seconds: float) -> dict[str, float]:
-    api_port = 14580 + INSTANCE
+    from gcs_bridge.mavlink.layout import addressing
+
+    api_port = addressing(INSTANCE).api_bind
     cmd = [sys.executable, "-m", "gcs_bridge.cli", "run", "--instance", str(INSTANCE), "--no-zenoh",
            "--duration", f"{seconds + 3.0:g}"]
     proc = start_vehicle(cmd)
@@ -157,7 +159,7 @@ def bench_setpoint_latency(seconds: float = 5.0) -> dict[str, float]:
     sent: dict[float, float] = {}
 
     def client():
-        conn = _client(14580 + INSTANCE)
+        conn = _client(bridge.links["api"].bound[1])
         t0 = time.monotonic()
         i = 0
         while time.monotonic() - t0 < seconds - 0.5:

@@ -67,13 +67,16 @@ def _udp_out(text: str):
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from gcs_bridge.mavlink.layout import MAX_INSTANCES
     from gcs_bridge.mavlink.telemetry import DEFAULT_HOME
     from gcs_bridge.zenoh.session import add_zenoh_arguments
 
     p = sub.add_parser("run", help="fly the virtual quadrotor: MAVLink on UDP (PX4 SITL ports), zenoh mirror")
     p.add_argument("--instance", type=int, default=0, metavar="N",
-                   help="vehicle N of a swarm: ports 18570+N / 14580+N, API destination 14540+N, sysid 1+N (default 0)")
-    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default 1 + instance)")
+                   help=f"vehicle N (0..{MAX_INSTANCES - 1}) of a swarm: for N < 40 PX4 SITL's ports 18570+N / "
+                        "14580+N, API destination 14540+N; beyond, the swarm layout (README); sysid 1 + N %% 254 "
+                        "(default 0)")
+    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default: the layout's, 1 + instance %% 254)")
     p.add_argument("--speed", type=_speed, default=1.0, metavar="K|max",
                    help="simulated seconds per wall second, or 'max' for as fast as possible (default 1)")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
@@ -91,9 +94,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_command)
 
 
-def _banner(args, sysid: int, plans, speed: float | None) -> list[str]:
-    from gcs_bridge.mavlink.link import API_BIND_PORT, API_DESTINATION_PORT, GCS_BIND_PORT, GCS_DESTINATION_PORT
-
+def _banner(args, sysid: int, plans, speed: float | None, where) -> list[str]:
+    """``where``: the instance's VehicleAddressing."""
     n = args.instance
     lat, lon, alt = args.home
     lines = [
@@ -103,23 +105,26 @@ def _banner(args, sysid: int, plans, speed: float | None) -> list[str]:
     for plan in plans:
         dest = "-" if plan.destination is None else f"{plan.destination[0]}:{plan.destination[1]}"
         lines.append(f"  {plan.name:<4} link {plan.bind[0]}:{plan.bind[1]} -> {dest}")
-    api_dest = API_DESTINATION_PORT + n
+    api_dest, gcs_dest = where.api_dest, where.gcs_dest
+    qgc = (f"nothing to type, it listens on UDP {gcs_dest}" if where.network == 0
+           else f"add a UDP comm link listening on port {gcs_dest} (MAVLink network {where.network})")
     lines += [
         "connect with:",
-        f"  QGroundControl: nothing to type, it listens on UDP {GCS_DESTINATION_PORT}",
-        f"  MAVProxy:       mavproxy.py --master=udpin:127.0.0.1:{GCS_DESTINATION_PORT}",
+        f"  QGroundControl: {qgc}",
+        f"  MAVProxy:       mavproxy.py --master=udpin:127.0.0.1:{gcs_dest}",
         f"  MAVSDK:         udpin://127.0.0.1:{api_dest}  (mavsdk 4: Mavsdk(cfg).add_any_connection(...);"
         f" mavsdk<4: System().connect(system_address=...))",
         f"  pymavlink:      mavutil.mavlink_connection(\"udpin:127.0.0.1:{api_dest}\")",
-        f"  or send to the vehicle's own port: mavutil.mavlink_connection(\"udpout:127.0.0.1:{API_BIND_PORT + n}\")",
+        f"  or send to the vehicle's own port: mavutil.mavlink_connection(\"udpout:127.0.0.1:{where.api_bind}\")",
     ]
     lines.append(
-        f"{READY_PREFIX} sysid={sysid} gcs={GCS_BIND_PORT + n} api={API_BIND_PORT + n} api_dest={api_dest}"
+        f"{READY_PREFIX} sysid={sysid} gcs={where.gcs_bind} api={where.api_bind} api_dest={api_dest}"
     )
     return lines
 
 
 def run_command(args: argparse.Namespace) -> int:
+    from gcs_bridge.mavlink.layout import LayoutError, addressing
     from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
     from gcs_bridge.mavlink.telemetry import MessageCache, TelemetryContext
     from gcs_bridge.mavlink.tlog import TlogWriter
@@ -133,9 +138,11 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"mavquad run: {text}", file=sys.stderr)
         return 2
 
-    if not 0 <= args.instance < 100:
-        return fail(f"--instance must be 0..99, got {args.instance}")
-    sysid = 1 + args.instance if args.sysid is None else args.sysid
+    try:
+        where = addressing(args.instance)
+    except LayoutError as exc:
+        return fail(f"--instance: {exc}")
+    sysid = where.sysid if args.sysid is None else args.sysid
     if not 1 <= sysid <= 255:
         return fail(f"--sysid must be 1..255, got {sysid}")
     try:
@@ -168,7 +175,9 @@ def run_command(args: argparse.Namespace) -> int:
     # (the bridge's sockets), and runs timers in this order, so the zenoh mirror
     # encodes right after the bridge, on warm caches.
     ports = [bridge]
-    zenoh_port = make_zenoh_port(args, vehicle, sysid, messages)
+    # zenoh keys carry the vehicle id (1 + instance: unique where sysids repeat),
+    # or the sysid given with --sysid
+    zenoh_port = make_zenoh_port(args, vehicle, sysid if args.sysid is not None else where.vehicle_id, messages)
     if zenoh_port is not None:
         ports.append(zenoh_port)
 
@@ -180,7 +189,7 @@ def run_command(args: argparse.Namespace) -> int:
         runtime.request_stop()
 
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    print("\n".join(_banner(args, sysid, plans, args.speed)), flush=True)
+    print("\n".join(_banner(args, sysid, plans, args.speed, where)), flush=True)
     try:
         stats = runtime.run()
     finally:

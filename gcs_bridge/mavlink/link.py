@@ -30,17 +30,19 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs_bridge.mavlink import layout
+from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
 from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache
 from gcs_bridge.mavlink.tlog import TlogWriter
 
 LOOPBACK = "127.0.0.1"
-GCS_BIND_PORT = 18570        # + instance
-GCS_DESTINATION_PORT = 14550  # QGroundControl, mavproxy.py: the same for every instance
-API_BIND_PORT = 14580        # + instance
-API_DESTINATION_PORT = 14540  # + instance: MAVSDK, offboard scripts
-RESERVED_PORTS = frozenset({GCS_DESTINATION_PORT, API_DESTINATION_PORT})  # the clients' ports: never bind them
+# The clients' ports (every network's ground station, MAVSDK's default): never bind them.
+RESERVED_PORTS = frozenset(
+    {GCS_DESTINATION_PORT, API_DESTINATION_PORT}
+    | {layout.network_gcs_port(g) for g in range(layout.MAX_NETWORKS)}
+)
 
 MAX_DATAGRAM = 65535
 MAX_DATAGRAMS_PER_POLL = 256   # bound the work of one poll under a flood
@@ -76,12 +78,13 @@ class LinkPlan:
 
 
 def default_link_plans(instance: int = 0, *, bind_host: str = LOOPBACK, outs: tuple[Address, ...] = ()) -> list[LinkPlan]:
-    """PX4 SITL's layout for instance N: GCS 18570+N -> 14550, API 14580+N -> 14540+N."""
-    if not 0 <= instance < 100:
-        raise ValueError(f"instance must be 0..99, got {instance}")
+    """The swarm layout's links for an instance (gcs_bridge.mavlink.layout): PX4
+    SITL's for 0-39 (GCS 18570+N -> 14550, API 14580+N -> 14540+N). LayoutError
+    (a ValueError) for an instance the layout cannot place."""
+    a = addressing(instance)
     plans = [
-        LinkPlan("gcs", (bind_host, GCS_BIND_PORT + instance), (LOOPBACK, GCS_DESTINATION_PORT), dict(GCS_RATES_HZ)),
-        LinkPlan("api", (bind_host, API_BIND_PORT + instance), (LOOPBACK, API_DESTINATION_PORT + instance), dict(ONBOARD_RATES_HZ)),
+        LinkPlan("gcs", (bind_host, a.gcs_bind), (LOOPBACK, a.gcs_dest), dict(GCS_RATES_HZ)),
+        LinkPlan("api", (bind_host, a.api_bind), (LOOPBACK, a.api_dest), dict(ONBOARD_RATES_HZ)),
     ]
     for i, out in enumerate(outs):
         plans.append(LinkPlan(f"out{i}", (bind_host, 0), out, dict(GCS_RATES_HZ)))
