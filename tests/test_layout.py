@@ -4,6 +4,7 @@ checked arithmetically for every instance."""
 from __future__ import annotations
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink import layout
 from gcs_bridge.mavlink.layout import (
@@ -15,6 +16,9 @@ from gcs_bridge.mavlink.layout import (
     ephemeral_port_range,
 )
 from gcs_bridge.mavlink.link import default_link_plans
+from gcs_bridge.mavlink.node import MavlinkNode, Peer
+from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, TelemetryContext
+from vehicle.sim import Vehicle
 
 LINUX_EPHEMERAL = (32768, 60999)
 
@@ -92,3 +96,23 @@ def test_check_layout_finds_collisions(monkeypatch):
     monkeypatch.setattr(layout, "SEGMENTS", ((40, 18500),))
     with pytest.raises(LayoutError, match="binds 18570 .*already bound by instance 0"):
         check_layout(100, ephemeral=LINUX_EPHEMERAL)
+
+
+def test_instance_254_is_sysid_1_with_a_uid_of_its_own_and_network_1s_port():
+    """Sysids repeat from network to network; AUTOPILOT_VERSION's uid comes from
+    the instance, so it does not (and stays the same from run to run)."""
+    client = mavlink2.MAVLink(None, 255, 190)
+    uids = {}
+    for i in (0, 254):
+        a = addressing(i)
+        node = MavlinkNode(Vehicle(), TelemetryContext(sysid=a.sysid, instance=i), {"gcs": GCS_RATES_HZ})
+        frame = mavlink2.MAVLink_command_long_message(a.sysid, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                      mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                                      0, 0, 0, 0, 0, 0).pack(client)
+        msg = mavlink2.MAVLink(None, 0, 0).parse_char(frame)
+        out = node.handle(msg, 0.0, Peer("gcs", ("127.0.0.1", 5000)))
+        (av,) = [o.message for o in out if o.message.get_type() == "AUTOPILOT_VERSION"]
+        uids[i] = av.uid
+    assert addressing(254).sysid == addressing(0).sysid == 1
+    assert uids == {0: 0x6D71_0000_0000_0001, 254: 0x6D71_0000_0000_00FF}
+    assert default_link_plans(254)[0].destination == ("127.0.0.1", 14701)

@@ -131,7 +131,7 @@ def bench_setpoint_latency(seconds: float = 5.0) -> dict[str, float]:
     from vehicle.sim import Vehicle
 
     vehicle = Vehicle()
-    bridge = MavlinkBridge.open(vehicle, TelemetryContext(sysid=1 + INSTANCE), default_link_plans(INSTANCE))
+    bridge = MavlinkBridge.open(vehicle, TelemetryContext(sysid=1 + INSTANCE, instance=INSTANCE), default_link_plans(INSTANCE))
     clock_log: list[tuple[float, int]] = []            # (wall, steps) at each poll
     applied: dict[float, int] = {}                     # vx -> first control step that ran with it
     k = vehicle.steps_per_control

@@ -156,7 +156,7 @@ def run_command(args: argparse.Namespace) -> int:
 
     vehicle = Vehicle(airframe, params, seed=args.seed)
     lat, lon, alt = args.home
-    ctx = TelemetryContext(sysid=sysid, home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt)
+    ctx = TelemetryContext(sysid=sysid, instance=args.instance, home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt)
     messages = MessageCache(ctx)   # one encode per message and instant, for the bridge and the mirror
     plans = default_link_plans(args.instance, bind_host=args.bind, outs=tuple(args.out))
     tlog = None

@@ -261,7 +261,7 @@ class CommandService:
             os_custom_version=[0] * 8,
             vendor_id=0,
             product_id=0,
-            uid=0x6D71_0000_0000_0000 | self._ctx.sysid,   # "mq" + sysid: stable, distinct per instance
+            uid=self._ctx.uid,   # "mq" + vehicle id: stable, distinct across a swarm (sysids repeat)
         )
 
     def _request_message(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):

@@ -57,9 +57,19 @@ class CommStats:
         return cls(errors_comm=min(errors, UINT16_MAX), drop_rate_comm=min(rate, 10000))
 
 
+# AUTOPILOT_VERSION.uid: "mq" in the top bytes, the vehicle id below.
+UID_PREFIX = 0x6D71_0000_0000_0000
+
+
 @dataclass(frozen=True, slots=True)
 class TelemetryContext:
-    """What an encoder needs besides the snapshot: who we are and where home is."""
+    """What an encoder needs besides the snapshot: who we are and where home is.
+
+    ``instance``: the vehicle's place in a swarm (gcs_bridge.mavlink.layout).
+    Sysids repeat from one MAVLink network to the next, so what must be unique
+    across a swarm (the uid) comes from the instance; without one (a vehicle
+    built by hand) the sysid stands in, which is the same in network 0.
+    """
 
     sysid: int = 1
     compid: int = mavlink2.MAV_COMP_ID_AUTOPILOT1
@@ -67,14 +77,27 @@ class TelemetryContext:
     home_lon_deg: float = DEFAULT_HOME[1]
     home_alt_m: float = DEFAULT_HOME[2]     # AMSL
     comm: CommStats = field(default_factory=CommStats)
+    instance: int | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 255:
             raise ValueError(f"sysid must be 1..255, got {self.sysid}")
+        if self.instance is not None and not 0 <= self.instance < 2**32:
+            raise ValueError(f"instance must be a non-negative 32-bit number, got {self.instance}")
         if not -90.0 <= self.home_lat_deg <= 90.0 or not -180.0 <= self.home_lon_deg <= 180.0:
             raise ValueError(f"home ({self.home_lat_deg}, {self.home_lon_deg}) is not a latitude/longitude")
         if not math.isfinite(self.home_alt_m):
             raise ValueError(f"home altitude must be finite, got {self.home_alt_m}")
+
+    @property
+    def vehicle_id(self) -> int:
+        """1 + instance (zenoh keys); the sysid when no instance was given."""
+        return self.sysid if self.instance is None else 1 + self.instance
+
+    @property
+    def uid(self) -> int:
+        """AUTOPILOT_VERSION.uid: stable for a vehicle id, distinct across a swarm."""
+        return UID_PREFIX | self.vehicle_id
 
 
 # ---- geodesy -----------------------------------------------------------------
