@@ -13,6 +13,11 @@ are counted and dropped, never carried into the next datagram. Bad CRCs, bad
 prefixes and unknown message ids are counted too (SYS_STATUS errors_comm /
 drop_rate_comm); nothing a peer sends raises.
 
+Before any decode, frames addressed to another system are cut out of each
+datagram by reading their target byte (:mod:`gcs_bridge.mavlink.routing`): in
+a swarm, QGroundControl sends every vehicle's traffic to every vehicle. They
+are counted (``foreign_in``), not decoded, and are no errors in SYS_STATUS.
+
 :class:`MavlinkBridge` is the runtime's Port: it waits on the links' sockets in
 ``poll``, feeds what arrives to the sans-I/O :class:`~gcs_bridge.mavlink.node.MavlinkNode`
 with the simulated time, and delivers the answers; ``on_timer`` sends the due
@@ -34,6 +39,7 @@ from gcs_bridge.mavlink import layout
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
+from gcs_bridge.mavlink.routing import drop_foreign_frames
 from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache
 from gcs_bridge.mavlink.tlog import TlogWriter
 
@@ -95,8 +101,10 @@ def default_link_plans(instance: int = 0, *, bind_host: str = LOOPBACK, outs: tu
 class LinkCounters:
     datagrams_in: int = 0
     bytes_in: int = 0
+    datagrams_decoded: int = 0   # handed to the parser (not those holding only foreign frames)
     frames_in: int = 0
     bad_in: int = 0          # bad frames, truncated tails, unknown messages
+    foreign_in: int = 0      # frames for another system, dropped undecoded (routing, not an error)
     frames_out: int = 0
     datagrams_out: int = 0
     send_errors: int = 0
@@ -127,6 +135,7 @@ class UdpLink:
             raise
         self._sock.setblocking(False)
         self.bound: Address = self._sock.getsockname()
+        self.sysid = sysid
         self._mav = mavlink2.MAVLink(None, sysid, compid)
         self._parsers: dict[Address, mavlink2.MAVLink] = {}
         self.peers: OrderedDict[Address, None] = OrderedDict()
@@ -184,6 +193,12 @@ class UdpLink:
                 continue
             self.counters.datagrams_in += 1
             self.counters.bytes_in += len(data)
+            data, foreign = drop_foreign_frames(data, self.sysid)
+            if foreign:
+                self.counters.foreign_in += foreign
+                if not data:
+                    continue
+            self.counters.datagrams_decoded += 1
             msgs, bad = self.parse_datagram(data, addr)
             bad_total += bad
             if msgs:
@@ -350,8 +365,10 @@ class MavlinkBridge:
         c = self.node.counters
         out = sum(link.counters.frames_out for link in self.links.values())
         dropped = sum(link.counters.send_errors for link in self.links.values())
+        foreign = sum(link.counters.foreign_in for link in self.links.values())
         return (
-            f"mavlink in={c.received} bad={c.bad_frames} unknown={c.unknown_messages} out={out} send_errors={dropped} "
+            f"mavlink in={c.received} bad={c.bad_frames} unknown={c.unknown_messages} foreign={foreign} "
+            f"out={out} send_errors={dropped} "
             f"commands={self.node.commands.counters.received} setpoints={self.node.offboard.counters.accepted} "
             f"setpoints_rejected={self.node.offboard.counters.rejected}"
         )

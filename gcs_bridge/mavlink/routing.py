@@ -1,0 +1,135 @@
+"""Which system a MAVLink frame is for, read from its bytes before any decode.
+
+QGroundControl's UDP link sends every message to every endpoint it has heard
+from, so in a swarm each vehicle receives the commands, parameter and mission
+traffic of every other vehicle of its network. Decoding those (CRC, struct
+unpack, a message object) only to throw them away costs more than the whole
+useful input of a vehicle. MAVLink's header carries the sender, not the target:
+the target is a payload field, ``target_system`` (``target`` in
+MANUAL_CONTROL), at an offset that depends on
+the message. That is what the C library's message-entry table
+(``target_system_ofs``) records; :data:`TARGET_SYSTEM_OFFSET` is the same table,
+built once from pymavlink's generated dialect.
+
+:func:`drop_foreign_frames` walks the frames of one datagram (MAVLink 1 and 2,
+several per datagram, signed or not) and cuts out those addressed to another
+system. Target 0 is the broadcast and stays; so do messages without a target.
+MAVLink 2 drops trailing zero bytes from a payload, so a target beyond the
+payload's length is 0 (a broadcast). The walk trusts the length byte and checks
+no CRC: anything it cannot frame (a truncated header, bytes that do not start a
+frame) is left, with everything after it, to the parser, which resyncs and
+counts the bad bytes. A corrupted frame whose target byte names another system
+is counted as foreign rather than bad; either way it is dropped.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+MAGIC_V1 = 0xFE
+MAGIC_V2 = 0xFD
+HEADER_V1 = 6          # magic, len, seq, sysid, compid, msgid
+HEADER_V2 = 10         # magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes)
+CRC_LEN = 2
+SIGNATURE_LEN = 13     # link id, 6-byte timestamp, 6-byte signature
+INCOMPAT_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+
+_FIELD = re.compile(r"(\d*)([a-zA-Z?])")
+
+
+def _wire_offsets(cls) -> dict[str, int]:
+    """Field name -> byte offset in the payload, in wire order (pymavlink's
+    ordered_fieldnames and its struct format, one code per field)."""
+    fmt = cls.unpacker.format
+    fmt = fmt.decode() if isinstance(fmt, (bytes, bytearray)) else fmt
+    codes = ["".join(m) for m in _FIELD.findall(fmt.lstrip("<"))]
+    if len(codes) != len(cls.ordered_fieldnames):
+        raise AssertionError(f"{cls.msgname}: {len(codes)} struct codes for {len(cls.ordered_fieldnames)} fields")
+    offsets, offset = {}, 0
+    for name, code in zip(cls.ordered_fieldnames, codes):
+        offsets[name] = offset
+        offset += struct.calcsize("<" + code)
+    if offset != cls.unpacker.size:
+        raise AssertionError(f"{cls.msgname}: fields add up to {offset} bytes, the payload is {cls.unpacker.size}")
+    return offsets
+
+
+# The one message whose target system field has another name (mavgen's
+# is_target_system_field makes the same exception).
+_TARGET_FIELD_BY_MESSAGE = {"MANUAL_CONTROL": "target"}
+
+
+def target_system_offsets(dialect=mavlink2) -> dict[int, int]:
+    """msgid -> offset of the target system in the payload, for every message of
+    ``dialect`` that has one: the messages mavgen flags HAVE_TARGET_SYSTEM, at
+    its ``target_system_ofs``."""
+    table = {}
+    for msgid, cls in dialect.mavlink_map.items():
+        field = _TARGET_FIELD_BY_MESSAGE.get(cls.msgname, "target_system")
+        if field in cls.fieldnames:
+            table[msgid] = _wire_offsets(cls)[field]
+    return table
+
+
+TARGET_SYSTEM_OFFSET: dict[int, int] = target_system_offsets()
+
+
+def frame_target(data: bytes, start: int = 0) -> tuple[int, int | None] | None:
+    """The frame starting at ``data[start]``: (its end, its target system, or None
+    for a message without one). None if no whole frame starts there."""
+    n = len(data)
+    magic = data[start] if start < n else -1
+    if magic == MAGIC_V2:
+        if start + HEADER_V2 > n:
+            return None
+        length = data[start + 1]
+        msgid = data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16
+        header = HEADER_V2
+        end = start + HEADER_V2 + length + CRC_LEN
+        if data[start + 2] & INCOMPAT_SIGNED:
+            end += SIGNATURE_LEN
+    elif magic == MAGIC_V1:
+        if start + HEADER_V1 > n:
+            return None
+        length = data[start + 1]
+        msgid = data[start + 5]
+        header = HEADER_V1
+        end = start + HEADER_V1 + length + CRC_LEN
+    else:
+        return None
+    if end > n:
+        return None
+    offset = TARGET_SYSTEM_OFFSET.get(msgid)
+    if offset is None:
+        return end, None
+    # MAVLink 2 truncates trailing zeros: a target past the payload is 0
+    return end, (data[start + header + offset] if offset < length else 0)
+
+
+def drop_foreign_frames(data: bytes, sysid: int) -> tuple[bytes, int]:
+    """``data`` without the frames addressed to a system other than ``sysid``
+    (nor 0), and how many were cut. Returns ``data`` itself when nothing is cut."""
+    n = len(data)
+    pos = 0
+    kept: bytearray | None = None
+    kept_from = 0
+    dropped = 0
+    while pos < n:
+        framed = frame_target(data, pos)
+        if framed is None:
+            break
+        end, target = framed
+        if target and target != sysid:
+            if kept is None:
+                kept = bytearray()
+            kept += data[kept_from:pos]
+            kept_from = end
+            dropped += 1
+        pos = end
+    if kept is None:
+        return data, 0
+    kept += data[kept_from:]
+    return bytes(kept), dropped
