@@ -200,3 +200,39 @@ def test_api_link_defaults_meet_client_needs():
     assert tm.ONBOARD_RATES_HZ["ATTITUDE"] >= 20 and tm.ONBOARD_RATES_HZ["LOCAL_POSITION_NED"] >= 20
     for table in (tm.GCS_RATES_HZ, tm.ONBOARD_RATES_HZ):
         assert table["HEARTBEAT"] == 1.0 and table["HOME_POSITION"] >= 0.5
+
+
+def test_rate_cap_caps_defaults_current_and_requested_rates():
+    s = tm.StreamScheduler(tm.ONBOARD_RATES_HZ)
+    s.cap_rates(5.0, now_s=1.0)
+    assert max(s.rates().values()) == 5.0 and s.rate_hz("BATTERY_STATUS") == 0.5
+    assert s.set_interval("ATTITUDE", 100.0, now_s=1.0) and s.rate_hz("ATTITUDE") == 5.0
+    assert s.set_interval("ATTITUDE", 0.0) and s.rate_hz("ATTITUDE") == 5.0        # the default, capped
+    assert s.set_interval("ATTITUDE", -1.0) and s.rate_hz("ATTITUDE") == 0.0       # off still works
+    for bad in (0.0, -1.0, 251.0, math.nan):
+        with pytest.raises(ValueError):
+            s.cap_rates(bad)
+
+
+def test_a_capped_node_sends_no_stream_faster_than_the_cap(make_snapshot):
+    from gcs_bridge.mavlink.node import MavlinkNode
+    from vehicle.params import ParameterStore
+
+    class Still:
+        params = ParameterStore()
+
+        def snapshot(self):
+            return snap
+
+    snap = make_snapshot()
+    node = MavlinkNode(Still(), CTX, {"gcs": tm.GCS_RATES_HZ, "api": tm.ONBOARD_RATES_HZ})
+    node.cap_stream_rates(2.0)
+    sent = Counter()
+    for k in range(10001):                  # 10 s of simulated time in 1 ms steps
+        now = k / 1000
+        deadline = node.deadline()
+        if deadline is not None and deadline <= now + 1e-12:
+            for out in node.on_timer(now, snap):
+                sent[(out.to.link, out.message.get_type())] += 1
+    assert sent[("api", "ATTITUDE")] == sent[("gcs", "ATTITUDE")] == 21   # slots 0, 0.5, ..., 10 s
+    assert max(sent.values()) == 21 and sent[("api", "BATTERY_STATUS")] == 6   # 0.5 Hz is under the cap

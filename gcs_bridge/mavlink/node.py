@@ -105,6 +105,11 @@ class MavlinkNode:
         self.ftp = FtpService(ctx)
         self.counters = NodeCounters()
 
+    def cap_stream_rates(self, max_hz: float, now_s: float = 0.0) -> None:
+        """Cap every stream of every link at ``max_hz`` (StreamScheduler.cap_rates)."""
+        for link in self.links.values():
+            link.streams.cap_rates(max_hz, now_s)
+
     # ---- link health, as SYS_STATUS reports it ------------------------------
 
     def note_bad_frames(self, n: int = 1) -> None:

@@ -478,6 +478,7 @@ class StreamScheduler:
 
     def __init__(self, rates_hz: Mapping[str, float], *, available: Mapping[str, object] = ENCODERS) -> None:
         self._available = available
+        self._max_rate_hz = MAX_RATE_HZ
         self._defaults: dict[str, float] = {}
         self._rates: dict[str, float] = {}
         self._next_slot: dict[str, int] = {}
@@ -523,7 +524,7 @@ class StreamScheduler:
         elif hz == 0.0:
             rate = self._defaults.get(name, 0.0)
         else:
-            rate = min(float(hz), MAX_RATE_HZ)
+            rate = min(float(hz), self._max_rate_hz)
         self._deadline_stale = True
         if rate == 0.0:
             self._rates.pop(name, None)
@@ -533,6 +534,26 @@ class StreamScheduler:
         # first slot of the new grid at or after now
         self._next_slot[name] = math.ceil(now_s * rate - 1e-9)
         return True
+
+    @property
+    def max_rate_hz(self) -> float:
+        return self._max_rate_hz
+
+    def cap_rates(self, max_hz: float, now_s: float = 0.0) -> None:
+        """No stream faster than ``max_hz`` from now on: the current rates, the
+        link's defaults (SET_MESSAGE_INTERVAL 0) and later requests are all
+        capped. A swarm of hundreds of vehicles on one core needs this; a
+        capped stream moves to the first slot of its new grid at or after now."""
+        if not (math.isfinite(max_hz) and 0.0 < max_hz <= MAX_RATE_HZ):
+            raise ValueError(f"rate cap must be in (0, {MAX_RATE_HZ}] Hz, got {max_hz}")
+        self._max_rate_hz = float(max_hz)
+        for name, hz in self._defaults.items():
+            self._defaults[name] = min(hz, self._max_rate_hz)
+        for name, rate in self._rates.items():
+            if rate > self._max_rate_hz:
+                self._rates[name] = self._max_rate_hz
+                self._next_slot[name] = math.ceil(now_s * self._max_rate_hz - 1e-9)
+        self._deadline_stale = True
 
     def interval_us(self, name_or_msgid: str | int) -> int:
         """MESSAGE_INTERVAL semantics: interval in us, -1 if off, 0 if not available."""
