@@ -1,7 +1,10 @@
 """The swarm's port and identity layout: PX4's for 0-39, collision-free beyond,
-checked arithmetically for every instance."""
+checked arithmetically for every instance and bound for real for 1000 vehicles."""
 
 from __future__ import annotations
+
+import resource
+import socket
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
@@ -15,7 +18,7 @@ from gcs_bridge.mavlink.layout import (
     check_layout,
     ephemeral_port_range,
 )
-from gcs_bridge.mavlink.link import default_link_plans
+from gcs_bridge.mavlink.link import MavlinkBridge, SwarmMember, default_link_plans
 from gcs_bridge.mavlink.node import MavlinkNode, Peer
 from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, TelemetryContext
 from vehicle.sim import Vehicle
@@ -116,3 +119,56 @@ def test_instance_254_is_sysid_1_with_a_uid_of_its_own_and_network_1s_port():
     assert addressing(254).sysid == addressing(0).sysid == 1
     assert uids == {0: 0x6D71_0000_0000_0001, 254: 0x6D71_0000_0000_00FF}
     assert default_link_plans(254)[0].destination == ("127.0.0.1", 14701)
+
+
+def test_a_thousand_vehicles_bind_their_ports_for_real():
+    """Instances 1000-1999 (both blocks, networks 3-7): 2000 UDP sockets in one
+    process; opening the swarm raises the open-file limit it needs."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard != resource.RLIM_INFINITY and hard < 2200:
+        pytest.skip(f"the hard open-file limit ({hard}) is below what 2000 sockets need")
+    instances = range(1000, 2000)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (min(soft, 1024), hard))   # the usual default: too few
+    bridge = None
+    try:
+        bridge = MavlinkBridge.open_swarm(SwarmMember.for_instance(Vehicle(), i) for i in instances)
+        assert resource.getrlimit(resource.RLIMIT_NOFILE)[0] > 2000
+        for i, endpoint in zip(instances, bridge.endpoints):
+            a = addressing(i)
+            assert endpoint.links["gcs"].bound == ("127.0.0.1", a.gcs_bind)
+            assert endpoint.links["api"].bound == ("127.0.0.1", a.api_bind)
+            assert endpoint.node.ctx.sysid == a.sysid
+        # the first and the last answer at their own ports with their own sysid
+        client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        client.bind(("127.0.0.1", 0))
+        client.settimeout(0.01)     # (fd numbers above 1024 here: no select.select)
+        mav = mavlink2.MAVLink(None, 255, 190)
+        clock = Vehicle()                                # what poll reads: time_s
+        try:
+            for i in (instances[0], instances[-1]):
+                a = addressing(i)
+                client.sendto(mavlink2.MAVLink_command_long_message(
+                    a.sysid, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0, mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+                    0, 0, 0, 0, 0, 0).pack(mav), ("127.0.0.1", a.api_bind))
+                ack = None
+                parser = mavlink2.MAVLink(None, 0, 0)
+                for _ in range(200):                     # bounded: each round waits at most 10 ms
+                    bridge.poll(clock, 0.0)
+                    try:
+                        data, source = client.recvfrom(2048)
+                    except TimeoutError:
+                        continue
+                    for m in parser.parse_buffer(data) or []:
+                        if m.get_type() == "COMMAND_ACK":
+                            ack = (m, source)
+                    if ack:
+                        break
+                assert ack is not None, f"instance {i} did not answer"
+                msg, source = ack
+                assert source == ("127.0.0.1", a.api_bind) and msg.get_srcSystem() == a.sysid
+        finally:
+            client.close()
+    finally:
+        if bridge is not None:
+            bridge.close()
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))

@@ -66,6 +66,15 @@ def _udp_out(text: str):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _rate_cap(text: str) -> float:
+    from gcs_bridge.mavlink.telemetry import MAX_RATE_HZ
+
+    value = _positive(text)
+    if value > MAX_RATE_HZ:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_RATE_HZ:g} Hz, got {text!r}")
+    return value
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from gcs_bridge.mavlink.layout import MAX_INSTANCES
     from gcs_bridge.mavlink.telemetry import DEFAULT_HOME
@@ -77,6 +86,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "14580+N, API destination 14540+N; beyond, the swarm layout (README); sysid 1 + N %% 254 "
                         "(default 0)")
     p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default: the layout's, 1 + instance %% 254)")
+    p.add_argument("--rate-cap", type=_rate_cap, default=None, metavar="HZ",
+                   help="no MAVLink stream of any link faster than HZ, requested rates included (default: no cap)")
     p.add_argument("--speed", type=_speed, default=1.0, metavar="K|max",
                    help="simulated seconds per wall second, or 'max' for as fast as possible (default 1)")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
@@ -166,7 +177,7 @@ def run_command(args: argparse.Namespace) -> int:
         except OSError as exc:
             return fail(f"--log {args.log}: {exc.strerror}")
     try:
-        bridge = MavlinkBridge.open(vehicle, ctx, plans, tlog=tlog, messages=messages)
+        bridge = MavlinkBridge.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=args.rate_cap)
     except OSError as exc:
         if tlog is not None:
             tlog.close()

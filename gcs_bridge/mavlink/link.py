@@ -18,20 +18,28 @@ datagram by reading their target byte (:mod:`gcs_bridge.mavlink.routing`): in
 a swarm, QGroundControl sends every vehicle's traffic to every vehicle. They
 are counted (``foreign_in``), not decoded, and are no errors in SYS_STATUS.
 
-:class:`MavlinkBridge` is the runtime's Port: it waits on the links' sockets in
-``poll``, feeds what arrives to the sans-I/O :class:`~gcs_bridge.mavlink.node.MavlinkNode`
-with the simulated time, and delivers the answers; ``on_timer`` sends the due
-streams and the vehicle's events.
+A :class:`VehicleEndpoint` is one vehicle's MAVLink side: its sans-I/O
+:class:`~gcs_bridge.mavlink.node.MavlinkNode`, its links and its place in the
+vehicle's event log. :class:`MavlinkBridge` is the runtime's Port over one or
+many endpoints (``mavquad run`` is the swarm of one): one selector waits on
+every socket in ``poll`` and feeds what arrives, with the simulated time, to
+the endpoint it belongs to; ``on_timer`` runs the endpoints whose timers are
+due (a heap of their deadlines, so a swarm of hundreds costs the same to ask as
+one) and sends their streams and events.
 """
 
 from __future__ import annotations
 
+import errno
+import heapq
+import os
 import selectors
 import socket
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -40,7 +48,7 @@ from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
 from gcs_bridge.mavlink.routing import drop_foreign_frames
-from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache
+from gcs_bridge.mavlink.telemetry import DEFAULT_HOME, GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache, TelemetryContext
 from gcs_bridge.mavlink.tlog import TlogWriter
 
 LOOPBACK = "127.0.0.1"
@@ -51,8 +59,9 @@ RESERVED_PORTS = frozenset(
 )
 
 MAX_DATAGRAM = 65535
-MAX_DATAGRAMS_PER_POLL = 256   # bound the work of one poll under a flood
+MAX_DATAGRAMS_PER_POLL = 256   # bound the input work of one poll (all sockets together) under a flood
 MAX_PEERS = 16                 # per link; least recently heard is dropped beyond this
+FD_HEADROOM = 64               # file descriptors a swarm process needs besides its sockets (zenoh, logs, epoll)
 
 
 Address = tuple[str, int]
@@ -253,100 +262,116 @@ class UdpLink:
         self._sock.close()
 
 
-class MavlinkBridge:
-    """The runtime Port for MAVLink: links + node. See the module docstring."""
+def ensure_open_file_limit(sockets: int) -> int:
+    """Make room for ``sockets`` more file descriptors: raise the soft
+    RLIMIT_NOFILE toward the hard limit if needed. Returns the soft limit.
+    OSError(EMFILE) saying what to raise when even the hard limit is too low.
 
-    def __init__(
-        self,
-        node: MavlinkNode,
-        links: list[UdpLink],
-        *,
-        tlog: TlogWriter | None = None,
-    ) -> None:
+    A swarm of N vehicles holds 2N sockets; the usual soft limit of 1024 stops
+    it near 500 vehicles.
+    """
+    try:
+        import resource
+    except ImportError:   # no rlimits on this platform: nothing to raise
+        return -1
+    try:
+        in_use = len(os.listdir("/proc/self/fd"))
+    except OSError:
+        in_use = FD_HEADROOM
+    needed = in_use + sockets + FD_HEADROOM
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or soft >= needed:
+        return soft
+    target = needed if hard == resource.RLIM_INFINITY else min(hard, needed)
+    if target > soft:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+        soft = target
+    if soft < needed:
+        raise OSError(errno.EMFILE, f"{sockets} sockets need about {needed} open files, but the hard limit "
+                                    f"(RLIMIT_NOFILE) is {hard}: raise it (ulimit -Hn, or LimitNOFILE= for a service)")
+    return soft
+
+
+class VehicleEndpoint:
+    """One vehicle's MAVLink side: its node, its links, its place in its event log.
+
+    All the per-vehicle logic of the bridge lives here, the same for one
+    vehicle and for a swarm; the :class:`MavlinkBridge` around it owns the
+    selector and decides who runs when. ``vehicle`` is the endpoint's own
+    vehicle (VehicleAPI plus ``events_since``); ``now_s`` comes from the
+    runtime's clock.
+    """
+
+    __slots__ = ("vehicle", "node", "links", "_tlog", "_event_cursor")
+
+    def __init__(self, vehicle, node: MavlinkNode, links: list[UdpLink], *, tlog: TlogWriter | None = None) -> None:
         names = [link.name for link in links]
         if len(set(names)) != len(names):
             raise ValueError(f"link names must be unique, got {names}")
         missing = set(node.links) ^ set(names)
         if missing:
             raise ValueError(f"node and links disagree on links: {sorted(missing)}")
+        self.vehicle = vehicle
         self.node = node
         self.links = {link.name: link for link in links}
         self._tlog = tlog
-        self._event_cursor = 0          # where this bridge is in the vehicle's event log
-        self._selector = selectors.DefaultSelector()
-        for link in links:
-            self._selector.register(link.fileno(), selectors.EVENT_READ, link)
+        self._event_cursor = 0          # where this endpoint is in the vehicle's event log
 
     @classmethod
     def open(
         cls,
         vehicle,
-        ctx,
-        plans: list[LinkPlan],
+        ctx: TelemetryContext,
+        plans: Sequence[LinkPlan],
         *,
         tlog: TlogWriter | None = None,
         messages: MessageCache | None = None,
-    ) -> MavlinkBridge:
+        rate_cap_hz: float | None = None,
+    ) -> VehicleEndpoint:
         """Bind every planned link (closing those already open if one fails).
-        ``messages``: share encoded messages with the zenoh mirror (see MessageCache)."""
+        ``messages``: share encoded messages with the zenoh mirror (see
+        MessageCache). ``rate_cap_hz``: no stream of any link faster than this."""
         links: list[UdpLink] = []
         try:
             for plan in plans:
                 links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog))
-        except OSError:
+            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages)
+            if rate_cap_hz is not None:
+                node.cap_stream_rates(rate_cap_hz)
+            return cls(vehicle, node, links, tlog=tlog)
+        except (OSError, ValueError):
             for link in links:
                 link.close()
             raise
-        node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages)
-        return cls(node, links, tlog=tlog)
 
-    # ---- Port ----------------------------------------------------------------
+    # ---- what the bridge calls --------------------------------------------
 
     def deadline(self) -> float | None:
         return self.node.deadline()
 
-    def on_timer(self, vehicle) -> None:
-        # (while the runtime catches up it polls every control step, so input
-        # does not wait for the backlog)
-        now = vehicle.time_s
-        self._send_events(vehicle)
-        self._deliver(self.node.on_timer(now, vehicle.snapshot()))
+    def run_timers(self, now_s: float) -> None:
+        """The vehicle's events, then every stream and service timer due at now_s."""
+        self.send_events()
+        self.deliver(self.node.on_timer(now_s, self.vehicle.snapshot()))
 
-    def poll(self, vehicle, timeout_s: float) -> bool:
-        if not self._receive(vehicle, timeout_s):
-            return False
-        self._send_events(vehicle)
-        return True
-
-    def _send_events(self, vehicle) -> None:
-        events, self._event_cursor = vehicle.events_since(self._event_cursor)
+    def send_events(self) -> None:
+        events, self._event_cursor = self.vehicle.events_since(self._event_cursor)
         if events:
-            self._deliver(self.node.events(events))
+            self.deliver(self.node.events(events))
 
-    def _receive(self, vehicle, timeout_s: float) -> bool:
-        try:
-            ready = self._selector.select(max(0.0, timeout_s))
-        except InterruptedError:
-            return False
-        for key, _ in ready:
-            link: UdpLink = key.data
-            messages, bad = link.receive()
-            if bad:
-                self.node.note_bad_frames(bad)
-            for addr, msg in messages:
-                self._deliver(self.node.handle(msg, vehicle.time_s, Peer(link.name, addr)))
-        return bool(ready)
+    def receive(self, link: UdpLink, now_s: float, max_datagrams: int) -> int:
+        """Handle what one of this endpoint's links has (at most max_datagrams);
+        returns how many datagrams that took from the socket."""
+        c = link.counters
+        before = c.datagrams_in + c.receive_errors
+        messages, bad = link.receive(max_datagrams)
+        if bad:
+            self.node.note_bad_frames(bad)
+        for addr, msg in messages:
+            self.deliver(self.node.handle(msg, now_s, Peer(link.name, addr)))
+        return c.datagrams_in + c.receive_errors - before
 
-    def close(self) -> None:
-        self._selector.close()
-        for link in self.links.values():
-            link.close()
-        if self._tlog is not None:
-            self._tlog.close()
-
-    # ---- delivery ------------------------------------------------------------
-
-    def _deliver(self, outgoing: list[Outgoing]) -> None:
+    def deliver(self, outgoing: list[Outgoing]) -> None:
         for item in outgoing:
             to = item.to
             if isinstance(to, Peer):
@@ -361,14 +386,193 @@ class MavlinkBridge:
                 for link in self.links.values():
                     link.send(item.message)
 
+    def close(self) -> None:
+        for link in self.links.values():
+            link.close()
+        if self._tlog is not None:
+            self._tlog.close()
+
+
+@dataclass(frozen=True, slots=True)
+class SwarmMember:
+    """What :meth:`MavlinkBridge.open_swarm` needs for one vehicle."""
+
+    vehicle: Any                      # VehicleAPI + events_since, e.g. vehicle.sim.Vehicle
+    ctx: TelemetryContext
+    plans: tuple[LinkPlan, ...]
+    messages: MessageCache | None = None
+
+    @classmethod
+    def for_instance(
+        cls,
+        vehicle,
+        instance: int,
+        *,
+        bind_host: str = LOOPBACK,
+        home: tuple[float, float, float] = DEFAULT_HOME,
+    ) -> SwarmMember:
+        """Vehicle ``instance`` of the swarm layout: its sysid, uid, links and a
+        MessageCache of its own (hand ``messages`` to its zenoh mirror)."""
+        a = addressing(instance)
+        lat, lon, alt = home
+        ctx = TelemetryContext(sysid=a.sysid, instance=instance, home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt)
+        return cls(vehicle, ctx, tuple(default_link_plans(instance, bind_host=bind_host)), MessageCache(ctx))
+
+
+_UNKNOWN = object()   # an endpoint's deadline that must be asked again
+
+
+class MavlinkBridge:
+    """The runtime Port for MAVLink: one vehicle or many. See the module docstring.
+
+    The runtime calls ``deadline()``, ``on_timer(sim)``, ``poll(sim, timeout_s)``
+    and ``close()``; ``sim`` only needs ``time_s`` (for one vehicle it is the
+    vehicle itself; for a swarm, the batch that steps them all).
+    """
+
+    def __init__(self, endpoints: Sequence[VehicleEndpoint]) -> None:
+        if not endpoints:
+            raise ValueError("a bridge needs at least one vehicle endpoint")
+        self.endpoints = list(endpoints)
+        self._selector = selectors.DefaultSelector()
+        for i, endpoint in enumerate(self.endpoints):
+            for link in endpoint.links.values():
+                self._selector.register(link.fileno(), selectors.EVENT_READ, (i, link))
+        # Each endpoint's deadline as last asked, and a heap of (deadline, index)
+        # entries; an entry is current only while it matches _known (others are
+        # dropped when they reach the top). Deadlines are asked again only for
+        # endpoints that ran timers or had input.
+        self._known: list[object] = [_UNKNOWN] * len(self.endpoints)
+        self._heap: list[tuple[float, int]] = []
+        self._next_first = 0            # where the next poll starts serving ready sockets
+        for i in range(len(self.endpoints)):
+            self._refresh(i)
+
+    @classmethod
+    def open(
+        cls,
+        vehicle,
+        ctx: TelemetryContext,
+        plans: Sequence[LinkPlan],
+        *,
+        tlog: TlogWriter | None = None,
+        messages: MessageCache | None = None,
+        rate_cap_hz: float | None = None,
+    ) -> MavlinkBridge:
+        """The bridge of one vehicle (``mavquad run``); see VehicleEndpoint.open."""
+        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz)])
+
+    @classmethod
+    def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None) -> MavlinkBridge:
+        """One bridge for many vehicles: raises the open-file limit as far as
+        needed (and allowed), binds every link, and on any failure closes what
+        it opened and re-raises."""
+        members = list(members)
+        ensure_open_file_limit(sum(len(m.plans) for m in members) + 1)   # + the selector's epoll fd
+        endpoints: list[VehicleEndpoint] = []
+        try:
+            for m in members:
+                endpoints.append(VehicleEndpoint.open(m.vehicle, m.ctx, m.plans, messages=m.messages,
+                                                      rate_cap_hz=rate_cap_hz))
+            return cls(endpoints)
+        except BaseException:
+            for endpoint in endpoints:
+                endpoint.close()
+            raise
+
+    # ---- one vehicle's view (mavquad run) ------------------------------------
+
+    def _only(self) -> VehicleEndpoint:
+        if len(self.endpoints) != 1:
+            raise AttributeError(f"this bridge serves {len(self.endpoints)} vehicles; use .endpoints")
+        return self.endpoints[0]
+
+    @property
+    def node(self) -> MavlinkNode:
+        return self._only().node
+
+    @property
+    def links(self) -> dict[str, UdpLink]:
+        return self._only().links
+
+    # ---- Port ----------------------------------------------------------------
+
+    def _refresh(self, i: int) -> None:
+        d = self.endpoints[i].deadline()
+        if d != self._known[i]:
+            self._known[i] = d
+            if d is not None:
+                heapq.heappush(self._heap, (d, i))
+                if len(self._heap) > 4 * len(self.endpoints) + 64:   # stale entries piled up: rebuild
+                    self._heap = [(k, j) for j, k in enumerate(self._known) if k is not None and k is not _UNKNOWN]
+                    heapq.heapify(self._heap)
+
+    def deadline(self) -> float | None:
+        heap, known = self._heap, self._known
+        while heap and known[heap[0][1]] != heap[0][0]:
+            heapq.heappop(heap)
+        return heap[0][0] if heap else None
+
+    def on_timer(self, sim) -> None:
+        # (while the runtime catches up it polls every control step, so input
+        # does not wait for the backlog)
+        now = sim.time_s
+        limit = now + 1e-12             # the runtime's own tolerance
+        heap, known = self._heap, self._known
+        due: list[int] = []
+        while heap and heap[0][0] <= limit:
+            d, i = heapq.heappop(heap)
+            if known[i] == d:
+                known[i] = _UNKNOWN
+                due.append(i)
+        for i in due:
+            self.endpoints[i].run_timers(now)
+            self._refresh(i)
+
+    def poll(self, sim, timeout_s: float) -> bool:
+        try:
+            ready = self._selector.select(max(0.0, timeout_s))
+        except InterruptedError:
+            return False
+        if not ready:
+            return False
+        now = sim.time_s
+        budget = MAX_DATAGRAMS_PER_POLL
+        share = max(1, budget // len(ready))
+        first = self._next_first % len(ready)
+        touched: dict[int, None] = {}
+        served = 0
+        for k in range(len(ready)):
+            if budget <= 0:
+                break
+            i, link = ready[(first + k) % len(ready)][0].data
+            budget -= self.endpoints[i].receive(link, now, min(share, budget))
+            touched[i] = None
+            served += 1
+        # a flood that used the whole budget: the sockets not served go first next time
+        self._next_first = first + served
+        for i in touched:
+            self.endpoints[i].send_events()
+            self._refresh(i)
+        return True
+
+    def close(self) -> None:
+        self._selector.close()
+        for endpoint in self.endpoints:
+            endpoint.close()
+
     def summary(self) -> str:
-        c = self.node.counters
-        out = sum(link.counters.frames_out for link in self.links.values())
-        dropped = sum(link.counters.send_errors for link in self.links.values())
-        foreign = sum(link.counters.foreign_in for link in self.links.values())
+        nodes = [e.node for e in self.endpoints]
+        links = [link for e in self.endpoints for link in e.links.values()]
+        count = len(self.endpoints)
         return (
-            f"mavlink in={c.received} bad={c.bad_frames} unknown={c.unknown_messages} foreign={foreign} "
-            f"out={out} send_errors={dropped} "
-            f"commands={self.node.commands.counters.received} setpoints={self.node.offboard.counters.accepted} "
-            f"setpoints_rejected={self.node.offboard.counters.rejected}"
+            ("mavlink " if count == 1 else f"mavlink vehicles={count} ")
+            + f"in={sum(n.counters.received for n in nodes)} bad={sum(n.counters.bad_frames for n in nodes)} "
+            f"unknown={sum(n.counters.unknown_messages for n in nodes)} "
+            f"foreign={sum(link.counters.foreign_in for link in links)} "
+            f"out={sum(link.counters.frames_out for link in links)} "
+            f"send_errors={sum(link.counters.send_errors for link in links)} "
+            f"commands={sum(n.commands.counters.received for n in nodes)} "
+            f"setpoints={sum(n.offboard.counters.accepted for n in nodes)} "
+            f"setpoints_rejected={sum(n.offboard.counters.rejected for n in nodes)}"
         )
