@@ -123,8 +123,9 @@ def open_swarm(instances, **kwargs) -> tuple[MavlinkBridge, Lockstep]:
     return bridge, Lockstep(vehicles)
 
 
-# instance 0 (network 0), 254 and 255 (network 1: sysids 1 and 2), 1500 (network 5)
-SWARM = (0, 254, 255, 1500)
+# instance 39 (network 0, PX4's ports), 254 and 255 (network 1: sysids 1 and 2),
+# 508 (network 2: sysid 1 again)
+SWARM = (39, 254, 255, 508)
 
 
 @pytest.fixture(scope="module")
@@ -132,15 +133,15 @@ def flown():
     """The swarm flown for 3 s of simulated time with its clients; the clients'
     view and the bridge, closed."""
     where = {i: addressing(i) for i in SWARM}
-    sockets = {"peer0": udp()}                 # network 0's client ports (14550, 14540) are not ours to bind
-    for i in SWARM[1:]:
+    sockets = {"peer39": udp()}                # network 0's ground station port, 14550, is not ours to bind
+    for i in SWARM:
         sockets[f"api{i}"] = udp(where[i].api_dest)
     for port in sorted({where[i].gcs_dest for i in SWARM[1:]}):
         sockets[f"gcs{port}"] = udp(port)
     sockets["script"] = udp()
     sockets["shout"] = udp()
     hb = pack(M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
-    script = [(0.0, "peer0", hb, where[0].gcs_bind), (0.0, "peer0", hb, where[0].api_bind)]
+    script = [(0.0, "peer39", hb, where[39].gcs_bind)]
     # QGC's way: the same command, for sysid 2 (of network 1), to every endpoint;
     # then a TIMESYNC that every vehicle answers, after whatever the command caused
     script += [(1.0, "shout", request_autopilot_version(2), where[i].gcs_bind) for i in SWARM]
@@ -165,7 +166,7 @@ def sources(received) -> set[tuple[int, int]]:
 
 def test_each_api_stream_arrives_at_its_own_port_from_its_vehicle(flown):
     where, clients, _ = flown
-    for i in SWARM[1:]:
+    for i in SWARM:
         got = clients.received[f"api{i}"]
         assert sources(got) == {(where[i].api_bind, where[i].sysid)}
         kinds = {m.get_type() for _, m in got}
@@ -176,11 +177,11 @@ def test_each_api_stream_arrives_at_its_own_port_from_its_vehicle(flown):
 def test_each_network_gcs_port_hears_its_own_vehicles_only(flown):
     where, clients, _ = flown
     net1 = f"gcs{where[254].gcs_dest}"
-    assert where[254].gcs_dest == where[255].gcs_dest == 14701 and where[1500].gcs_dest == 14705
+    assert where[254].gcs_dest == where[255].gcs_dest == 14701 and where[508].gcs_dest == 14702
     assert sources(clients.of(net1, "HEARTBEAT")) == {(where[254].gcs_bind, 1), (where[255].gcs_bind, 2)}
-    assert sources(clients.of("gcs14705", "HEARTBEAT")) == {(where[1500].gcs_bind, where[1500].sysid)}
-    # instance 0 streams both links to a client that spoke to it
-    assert sources(clients.of("peer0", "HEARTBEAT")) == {(where[0].gcs_bind, 1), (where[0].api_bind, 1)}
+    assert sources(clients.of("gcs14702", "HEARTBEAT")) == {(where[508].gcs_bind, 1)}
+    # instance 39's GCS link streams to 14550 and to a client that spoke to it
+    assert sources(clients.of("peer39", "HEARTBEAT")) == {(where[39].gcs_bind, 40)}
 
 
 def test_a_command_sent_to_everyone_is_acked_by_its_target_only(flown):
@@ -192,18 +193,17 @@ def test_a_command_sent_to_everyone_is_acked_by_its_target_only(flown):
         (where[255].gcs_bind, 2, M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED)]
     assert sources(clients.of("shout", "AUTOPILOT_VERSION")) == {(where[255].gcs_bind, 2)}
     foreign = {i: e.links["gcs"].counters.foreign_in for i, e in zip(SWARM, bridge.endpoints)}
-    assert foreign == {0: 1, 254: 1, 255: 0, 1500: 1}
+    assert foreign == {39: 1, 254: 1, 255: 0, 508: 1}
     assert "vehicles=4 " in bridge.summary() and "foreign=3 " in bridge.summary()
 
 
-def test_instance_254_is_sysid_1_with_a_uid_of_its_own_on_network_1(flown):
+def test_sysids_repeat_across_networks_but_uids_do_not(flown):
     where, clients, _ = flown
     uids = {src[1]: m.uid for src, m in clients.of("script", "AUTOPILOT_VERSION")}
     by_instance = {i: uids[where[i].api_bind] for i in SWARM}
-    assert where[254].sysid == where[0].sysid == 1
-    assert by_instance[254] != by_instance[0]
+    assert where[254].sysid == where[508].sysid == 1
+    assert by_instance[254] != by_instance[508]
     assert len(set(by_instance.values())) == len(SWARM)
-    assert where[254].gcs_dest == 14701                         # network 1's ground station port
     # stable: the uid is the instance's, whatever the process
     assert by_instance[254] == SwarmMember.for_instance(None, 254).ctx.uid
 
