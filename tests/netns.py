@@ -47,6 +47,7 @@ DEVICE = "veth0"              # the same name in each namespace: names are per n
 IP_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 10.0
 MAX_LINES = 20_000            # kept per process; older lines are dropped
+MAX_WAKEUPS = 1_000_000       # bounds every wait loop besides its deadline
 
 _pair_numbers = count()
 
@@ -111,7 +112,7 @@ class HostProcess:
         end = time.monotonic() + timeout_s
         seen = 0
         with self._new_line:
-            while True:
+            for _ in range(MAX_WAKEUPS):
                 for line in self.lines[seen:]:
                     if test(line):
                         return line
@@ -120,6 +121,7 @@ class HostProcess:
                 if self._eof or left <= 0:
                     return None
                 self._new_line.wait(min(left, 1.0))
+            return None
 
     def output(self) -> str:
         with self._new_line:
@@ -225,7 +227,9 @@ def _kill_namespace_processes(name: str, timeout_s: float) -> None:
             except (ProcessLookupError, PermissionError):
                 pass
         end = time.monotonic() + wait_s
-        while time.monotonic() < end and any(_pid_alive(p) for p in pids):
+        for _ in range(MAX_WAKEUPS):
+            if time.monotonic() >= end or not any(_pid_alive(p) for p in pids):
+                break
             time.sleep(0.05)
 
 

@@ -33,7 +33,9 @@ def udp_echo(spec: dict, emit, should_stop) -> dict:
         end = time.monotonic() + float(spec.get("max_s", 60.0))
         max_answers = int(spec.get("max_answers", 100))
         heed_stop = not spec.get("ignore_stop", False)
-        while answered < max_answers and time.monotonic() < end and not (heed_stop and should_stop()):
+        for _ in range(int(float(spec.get("max_s", 60.0)) / RECV_TIMEOUT_S) + max_answers + 1):
+            if answered >= max_answers or time.monotonic() >= end or (heed_stop and should_stop()):
+                break
             try:
                 data, peer = sock.recvfrom(2048)
             except socket.timeout:

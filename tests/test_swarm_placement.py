@@ -171,6 +171,8 @@ def test_a_placement_the_cluster_cannot_hold_fails_within_its_timeout(local_ray)
     with pytest.raises(PlacementError, match="no room for 2 workers"):
         RayWorkers(swarm_workers.udp_echo, [{}] * 2, import_paths=[TESTS], strategy="STRICT_SPREAD", ready_timeout_s=3)
     end = time.monotonic() + 30                           # Ray frees a removed group's CPUs by itself
-    while ray.available_resources().get("CPU") != 2 and time.monotonic() < end:
+    for _ in range(300):
+        if ray.available_resources().get("CPU") == 2 or time.monotonic() > end:
+            break
         time.sleep(0.1)
     assert ray.available_resources().get("CPU") == 2      # nothing left reserved

@@ -46,7 +46,9 @@ def main() -> int:
     with connect_ray(args.address, node_ip_address=args.node_ip, log_to_driver=False):
         end = time.monotonic() + args.wall_s
         nodes = live_nodes(ray)
-        while len(nodes) < args.nodes and time.monotonic() < end:
+        for _ in range(int(args.wall_s / 0.2) + 1):
+            if len(nodes) >= args.nodes or time.monotonic() > end:
+                break
             time.sleep(0.2)
             nodes = live_nodes(ray)
         result["nodes"] = nodes
