@@ -26,11 +26,13 @@ Two backends, one interface (:class:`Workers`):
 The caller sees one stream of events, plain dicts with ``worker`` (the index),
 ``kind`` and ``node_ip``:
 
-``started``  (``pid``, ``hostname``), ``report`` (``report``: what the worker emitted),
-and one terminal event per worker: ``done`` (``result``), ``failed`` (``error``,
-``traceback``: the function raised), ``died`` (``error``: the process or actor
-vanished, or stopped answering), ``killed`` (the caller killed it after its
-stop grace ran out).
+``started`` (``pid``, ``hostname``; always before the function runs), ``report``
+(``report``: what the worker emitted), and one terminal event per worker:
+``done`` (``result``), ``failed`` (``error``, ``traceback``: the function
+raised), ``died`` (``error``: the process or actor vanished, or stopped
+answering), ``killed`` (the caller killed it, e.g. after its stop grace).
+A process's reports reach the caller as they are emitted; an actor's wait in
+the actor for the next poll, so the last ones before an actor dies can be lost.
 
 Every wait is bounded: a dead process is seen as the end of its pipe, a dead
 actor as Ray's ActorDiedError on the pending poll, and an actor that holds a
