@@ -1,6 +1,6 @@
 """Zenoh JSON commands -> vehicle Commands, and telemetry payloads (sans-I/O: no
-session, no vehicle; the end-to-end tests with real sessions are in
-test_zenoh_mirror.py)."""
+session, no vehicle; the mirror's core is in test_zenoh_core.py, the end-to-end
+tests with real sessions are in test_zenoh_mirror.py)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink import telemetry
 from gcs_bridge.zenoh.commands import ParsedCommand, Rejection, parse_command, request_id_of
-from gcs_bridge.zenoh.mirror import STREAMS, zenoh_rates_hz
+from gcs_bridge.zenoh.keys import VehicleIdentity
 from gcs_bridge.zenoh.payloads import dumps, event_payload, message_json, message_payload, status_payload
 from gcs_bridge.zenoh.session import ZenohOptions, ZenohOptionsError, options_from_args
+from gcs_bridge.zenoh.streams import STREAMS, zenoh_rates_hz
 from vehicle.interface import (
     Arm,
     Disarm,
@@ -137,7 +138,7 @@ def test_payload_numbers_are_what_a_mavlink_receiver_decodes(make_snapshot):
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     for key, stream in STREAMS.items():
         msg = telemetry.ENCODERS[stream.message](snap, ctx)
-        payload = json.loads(stream.build(msg, snap))     # what a subscriber gets
+        payload = json.loads(dumps(stream.build(msg, snap)))     # what a subscriber gets
         decoded = mav.decode(bytearray(msg.pack(mav))).to_dict()
         del decoded["mavpackettype"]
         for field, value in decoded.items():
@@ -163,13 +164,14 @@ def test_every_encoded_message_and_a_text_decode_the_same_as_in_pymavlink(make_s
         assert list(payload)[: len(decoded)] == list(decoded), msg.get_type()   # same fields, same order
         for field, value in decoded.items():
             assert payload[field] == value and type(payload[field]) is type(value), (msg.get_type(), field)
-        assert json.loads(dumps(payload)) == payload
-        # the JSON written from the template is the JSON encoder's, byte for byte
-        assert message_json(msg, 3210) == dumps(payload), msg.get_type()
+        # the JSON carries exactly those values and types, in pymavlink's field order
+        from_json = json.loads(message_json(msg, 3210))
+        assert from_json == payload and list(from_json) == list(payload), msg.get_type()
+        assert all(type(from_json[f]) is type(v) for f, v in payload.items()), msg.get_type()
 
 
 def test_a_nan_or_inf_field_is_published_as_null():
-    """The template cannot write NaN (JSON has none): such a message takes the dict path."""
+    """JSON has no NaN or Inf: the encoder writes null, inside arrays too."""
     nan_roll = mavlink2.MAVLink_attitude_message(100, math.nan, 0.5, 1.0, 0.0, 0.0, 0.0)
     inf_q = mavlink2.MAVLink_attitude_quaternion_message(100, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                                                          (0.0, math.inf, 0.0, 0.0))
@@ -181,7 +183,7 @@ def test_a_nan_or_inf_field_is_published_as_null():
 def test_heartbeat_says_armed_mode_and_landed_state_in_words(make_snapshot):
     snap = make_snapshot(armed=True, mode=FlightMode.OFFBOARD)
     msg = telemetry.encode_heartbeat(snap, telemetry.TelemetryContext())
-    payload = json.loads(STREAMS["heartbeat"].build(msg, snap))
+    payload = json.loads(dumps(STREAMS["heartbeat"].build(msg, snap)))
     assert payload["armed"] is True and payload["mode"] == "OFFBOARD" and payload["landed_state"] == "ON_GROUND"
     assert payload["custom_mode"] == FlightMode.OFFBOARD.px4_custom_mode
 
@@ -195,8 +197,10 @@ def test_an_event_keeps_its_whole_text_and_says_its_severity():
 
 def test_status_is_json_even_with_nan_and_carries_counters(make_snapshot):
     snap = make_snapshot(thrust_n=math.nan)
-    doc = json.loads(dumps(status_payload(snap, 3, {"published": 5})))
-    assert doc["sysid"] == 3 and doc["motors"]["thrust_n"] is None
+    identity = VehicleIdentity.of_instance(256)
+    doc = json.loads(dumps(status_payload(snap, identity, {"published": 5})))
+    assert (doc["vehicle_id"], doc["sysid"], doc["network"]) == (257, 3, 1)
+    assert doc["motors"]["thrust_n"] is None
     assert doc["counters"]["zenoh"] == {"published": 5} and doc["setpoint"] is None
 
 

@@ -102,7 +102,8 @@ def bench_put(session, key: str, n: int = 20000) -> float:
 def bench_encode(ctx, n: int = 5000) -> float:
     """The mirror's per-sample work before put for ATTITUDE (encoder + payload + JSON), in us."""
     from gcs_bridge.mavlink import telemetry
-    from gcs_bridge.zenoh.mirror import STREAMS
+    from gcs_bridge.zenoh.payloads import dumps
+    from gcs_bridge.zenoh.streams import STREAMS
     from vehicle.sim import Vehicle
 
     v = Vehicle()
@@ -112,7 +113,7 @@ def bench_encode(ctx, n: int = 5000) -> float:
     encode = telemetry.ENCODERS[stream.message]
     t0 = time.perf_counter()
     for _ in range(n):
-        stream.build(encode(snap, ctx), snap)
+        dumps(stream.build(encode(snap, ctx), snap))
     return (time.perf_counter() - t0) / n * 1e6
 
 

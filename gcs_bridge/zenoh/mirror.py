@@ -47,20 +47,12 @@ import queue
 import threading
 import traceback
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 from gcs_bridge.mavlink import telemetry
 from gcs_bridge.zenoh.commands import ParsedCommand, Rejection, parse_command, request_id_of
-from gcs_bridge.zenoh.payloads import (
-    PayloadBuilder,
-    dumps,
-    event_payload,
-    heartbeat_json,
-    motors_json,
-    plain_json,
-    status_payload,
-)
+from gcs_bridge.zenoh.keys import VehicleIdentity
+from gcs_bridge.zenoh.payloads import dumps, event_payload, status_payload
 from gcs_bridge.zenoh.session import (
     ZenohOptions,
     ZenohOptionsError,
@@ -68,39 +60,11 @@ from gcs_bridge.zenoh.session import (
     options_from_args,
     session_config,
 )
+from gcs_bridge.zenoh.streams import EVENT_KEY, STREAMS, zenoh_rates_hz
 from vehicle.interface import CommandResult, Result, Snapshot, boot_ms
 
 __all__ = ["ZenohMirror", "add_zenoh_arguments", "make_zenoh_port", "STREAMS", "zenoh_rates_hz"]
 
-
-@dataclass(frozen=True, slots=True)
-class Stream:
-    """One telemetry key: which MAVLink encoder feeds it, and at whose rate."""
-
-    message: str          # name in telemetry.ENCODERS
-    rate_of: str          # the MAVLink stream whose API-link rate this key follows
-    build: PayloadBuilder  # -> the JSON bytes to put
-
-
-STREAMS: dict[str, Stream] = {
-    "heartbeat": Stream("HEARTBEAT", "HEARTBEAT", heartbeat_json),
-    "attitude": Stream("ATTITUDE", "ATTITUDE", plain_json),
-    "attitude_quaternion": Stream("ATTITUDE_QUATERNION", "ATTITUDE_QUATERNION", plain_json),
-    "local_position_ned": Stream("LOCAL_POSITION_NED", "LOCAL_POSITION_NED", plain_json),
-    "global_position_int": Stream("GLOBAL_POSITION_INT", "GLOBAL_POSITION_INT", plain_json),
-    "battery": Stream("BATTERY_STATUS", "BATTERY_STATUS", plain_json),
-    # The API link streams motors as SERVO_OUTPUT_RAW (PWM); zenoh gives the 0..1
-    # outputs of ACTUATOR_OUTPUT_STATUS, at the same rate.
-    "motors": Stream("ACTUATOR_OUTPUT_STATUS", "SERVO_OUTPUT_RAW", motors_json),
-}
-
-
-def zenoh_rates_hz(link_rates_hz: Mapping[str, float] = telemetry.ONBOARD_RATES_HZ) -> dict[str, float]:
-    """Per zenoh key, the rate of the matching stream on the MAVLink API link."""
-    return {key: link_rates_hz[s.rate_of] for key, s in STREAMS.items() if link_rates_hz.get(s.rate_of, 0.0) > 0.0}
-
-
-EVENT_KEY = "statustext"   # the vehicle's events (STATUSTEXT on MAVLink), as they happen
 
 MAX_QUEUED = 1000          # callbacks refuse (and count) input beyond this backlog
 MAX_HANDLED_PER_POLL = 64  # a flood cannot keep poll() from returning to the loop
@@ -129,6 +93,7 @@ class ZenohMirror:
     ) -> None:
         self.options = options
         self.sysid = sysid
+        self.identity = VehicleIdentity(vehicle_id=sysid, sysid=sysid)
         # share the MAVLink bridge's cache: the messages it sent this instant are encoded already
         self.messages = messages or telemetry.MessageCache(telemetry.TelemetryContext(sysid=sysid))
         self.base = f"{options.prefix}/{sysid}"
@@ -238,7 +203,7 @@ class ZenohMirror:
                 continue
             stream = STREAMS[key]
             try:
-                ready.append((key, stream.build(encode(stream.message, snap), snap)))
+                ready.append((key, dumps(stream.build(encode(stream.message, snap), snap))))
             except Exception as exc:   # a bug in an encoder: never into the loop
                 self._count_error(key, exc)
         if events:
@@ -434,7 +399,7 @@ class ZenohMirror:
                 query.reply_err("no snapshot yet")
                 return
             self.counters["status_queries"] += 1
-            query.reply(f"{self.base}/status", dumps(status_payload(snap, self.sysid, self.counters)),
+            query.reply(f"{self.base}/status", dumps(status_payload(snap, self.identity, self.counters)),
                         encoding=_json_encoding())
 
     def _matching_callback(self, key: str) -> Callable[[Any], None]:
