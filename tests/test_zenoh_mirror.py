@@ -4,7 +4,8 @@ script, `mavquad router`), pymavlink on the API link in this process. No zenoh
 session ever opens in the pytest process itself (nothing to hang at exit, and
 nothing forks after a session exists).
 
-Instances 20-29 (zenoh peers on 7467-7476, router on 7479), multicast scouting
+Instances 20-29 (zenoh peers on 7467-7476, router on 7479), and a swarm of
+vehicles in one process (tools/zenoh_swarm.py, on 7478); multicast scouting
 off everywhere, loopback only.
 """
 
@@ -15,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -213,7 +215,9 @@ def test_attitude_and_position_at_the_api_rates_with_the_mavlink_values(zenoh_ve
         topic = msg.get_type().lower()
         z = zenoh_by[topic].get(msg.time_boot_ms)
         if z is not None:
-            assert z == fields(msg), topic
+            mav_fields = fields(msg)
+            assert {f: z[f] for f in mav_fields} == mav_fields, topic
+            assert {f: z[f] for f in set(z) - set(mav_fields)} == {"sysid": 21, "network": 0}, topic
             matched += 1
     assert matched > 100, f"only {matched} samples in common"
 
@@ -375,3 +379,123 @@ def test_a_client_whose_router_comes_later_joins_it(zenoh_vehicle, processes):
     code, out, err = finish(sub)
     assert code == 0, err
     assert len([s for s in json_lines(out) if "payload" in s]) > 50
+
+
+# ---- a swarm worker: many vehicles on one session -------------------------------------
+
+SWARM_EP = "tcp/127.0.0.1:7478"        # instance 31's peer port; no test runs instance 31 with zenoh
+SWARM_INSTANCES = (253, 254, 255)      # ids 254, 255, 256: sysid 254 in network 0, then sysids 1, 2 in network 1
+SWARM_IDS = tuple(1 + i for i in SWARM_INSTANCES)
+
+SWARM_PROBE = r'''
+import json, queue, sys, time, zenoh
+spec = json.loads(sys.argv[1])
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("listen/endpoints", "[]")
+conf.insert_json5("connect/endpoints", json.dumps([spec["connect"]]))
+conf.insert_json5("connect/timeout_ms", "-1")
+conf.insert_json5("connect/exit_on_failure", "false")
+got = queue.SimpleQueue()
+out = {"attitude": {}, "swarm": [], "acks": [], "alive": []}
+want = set(spec["ids"])
+
+def take(timeout):
+    try:
+        kind, key, data = got.get(timeout=timeout)
+    except queue.Empty:
+        return
+    if kind == "alive":
+        out["alive"].append(key)
+    elif key.endswith("/attitude"):
+        out["attitude"][key] = json.loads(data)
+    elif "/swarm/" in key:
+        out["swarm"].append(json.loads(data))
+    elif key.endswith("/cmd/ack"):
+        out["acks"].append(json.loads(data))
+
+def until(done, seconds):
+    end = time.monotonic() + seconds
+    while not done() and time.monotonic() < end:
+        take(0.05)
+
+with zenoh.open(conf) as s:
+    put = lambda kind: (lambda smp: got.put((kind, str(smp.key_expr), smp.payload.to_bytes())))
+    subs = [s.declare_subscriber(k, put("data")) for k in ("mavquad/*/attitude", "mavquad/swarm/*/state",
+                                                             "mavquad/*/cmd/ack")]
+    subs.append(s.liveliness().declare_subscriber("mavquad/*/alive", put("alive"), history=True))
+    until(lambda: {int(k.split("/")[1]) for k in out["attitude"]} == want and out["swarm"]
+          and len(out["alive"]) == len(want), 30.0)
+    out["command"] = [json.loads(r.ok.payload.to_bytes()) for r in
+                      s.get(spec["command_key"], payload=spec["command"], timeout=5.0) if r.ok is not None]
+    acked_ms = out["command"][0]["time_boot_ms"] if out["command"] else 0
+    until(lambda: out["swarm"][-1]["time_boot_ms"][0] > acked_ms and out["acks"], 10.0)
+    out["status"] = [json.loads(r.ok.payload.to_bytes()) for r in s.get("mavquad/*/status", timeout=5.0)
+                     if r.ok is not None]
+    for sub in subs:
+        sub.undeclare()
+print(json.dumps(out), flush=True)
+'''
+
+
+def start_swarm(processes: list, *extra: str) -> subprocess.Popen:
+    """tools/zenoh_swarm.py serving SWARM_INSTANCES; returns once it says it is ready (bounded)."""
+    host = spawn(["tools/zenoh_swarm.py", "--vehicles", str(len(SWARM_INSTANCES)),
+                  "--first-instance", str(SWARM_INSTANCES[0]), "--listen", SWARM_EP, "--worker", "w0",
+                  "--duration", "300", *extra])
+    processes.append(host)
+    lines: list[str] = []
+    ready = threading.Event()
+
+    def read() -> None:
+        for line in host.stdout:
+            lines.append(line)
+            if line.startswith("zenoh_swarm ready:"):
+                ready.set()
+        ready.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    assert ready.wait(30.0) and host.poll() is None, "".join(lines) + host.stderr.read()
+    return host
+
+
+def test_one_session_mirrors_several_vehicles_and_a_command_reaches_one_only(processes):
+    host = start_swarm(processes, "--speed", "2")
+    spec = {"connect": SWARM_EP, "ids": list(SWARM_IDS), "command_key": "mavquad/255/cmd/mode",
+            "command": json.dumps({"mode": "POSCTL", "id": "only-255"})}
+    code, out, err = finish(spawn(["-c", SWARM_PROBE, json.dumps(spec)]), timeout_s=90)
+    assert code == 0, err
+    seen = json.loads(out.splitlines()[-1])
+
+    # mavquad/*/attitude follows every vehicle, and each payload says which MAVLink system it is
+    assert set(seen["attitude"]) == {f"mavquad/{i}/attitude" for i in SWARM_IDS}
+    ident = {key.split("/")[1]: (a["sysid"], a["network"]) for key, a in seen["attitude"].items()}
+    assert ident == {"254": (254, 0), "255": (1, 1), "256": (2, 1)}
+    assert sorted(seen["alive"]) == [f"mavquad/{i}/alive" for i in SWARM_IDS]
+
+    # one columnar sample carries them all, in equal-length arrays
+    first, last = seen["swarm"][0], seen["swarm"][-1]
+    assert {len(v) for v in first.values()} == {3}
+    assert first["vehicle_id"] == list(SWARM_IDS) and first["sysid"] == [254, 1, 2] and first["network"] == [0, 1, 1]
+    assert len(set(first["lon"])) == 3          # homes 5 m apart, east
+
+    # the command on vehicle 255's key: acked by it, and it alone changed mode
+    (ack,) = seen["command"]
+    assert ack["accepted"] is True and ack["id"] == "only-255" and (ack["sysid"], ack["network"]) == (1, 1)
+    assert [a["id"] for a in seen["acks"]] == ["only-255"]
+    assert last["mode"] == ["HOLD", "POSCTL", "HOLD"]
+    status = {s["vehicle_id"]: s for s in seen["status"]}
+    assert set(status) == set(SWARM_IDS)
+    assert {i: s["mode"] for i, s in status.items()} == {254: "HOLD", 255: "POSCTL", 256: "HOLD"}
+    assert status[255]["counters"]["zenoh"]["commands_accepted"] == 1
+    assert status[254]["counters"]["zenoh"]["commands"] == 0
+    # only attitude has a follower: nothing else of any vehicle was built
+    for s in status.values():
+        zc = s["counters"]["zenoh"]
+        assert zc["published"] <= ATTITUDE_HZ * s["time_boot_ms"] / 1000 + 1, zc
+        assert zc["unsubscribed"] > zc["published"], zc
+
+    host.send_signal(signal.SIGTERM)
+    code, out, err = finish(host)
+    assert code == 0, out + err

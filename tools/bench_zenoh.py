@@ -99,13 +99,14 @@ def bench_put(session, key: str, n: int = 20000) -> float:
     return dt / n * 1e6
 
 
-def bench_encode(ctx, n: int = 5000) -> float:
+def bench_encode(n: int = 5000) -> float:
     """The mirror's per-sample work before put for ATTITUDE (encoder + payload + JSON), in us."""
     from gcs_bridge.mavlink import telemetry
     from gcs_bridge.zenoh.payloads import dumps
     from gcs_bridge.zenoh.streams import STREAMS
     from vehicle.sim import Vehicle
 
+    ctx = telemetry.TelemetryContext()
     v = Vehicle()
     v.run_for(0.1)
     snap = v.snapshot()
@@ -117,13 +118,11 @@ def bench_encode(ctx, n: int = 5000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
-def run_flight(seconds: float, mirror) -> None:
+def run_flight(v, seconds: float, mirror) -> None:
     """A real-time hover with the mirror as its only port (for the latency figures)."""
     from vehicle.interface import Arm, Takeoff
     from vehicle.runtime import Runtime
-    from vehicle.sim import Vehicle
 
-    v = Vehicle()
     v.submit(Arm())
     v.submit(Takeoff(3.0))
     Runtime(v, [mirror], speed=1.0, duration_s=seconds).run()
@@ -250,26 +249,31 @@ def main(argv: list[str] | None = None) -> int:
 
     from importlib.metadata import version
 
-    from gcs_bridge.zenoh.mirror import ZenohMirror, zenoh_rates_hz
+    from gcs_bridge.zenoh.keys import VehicleIdentity
+    from gcs_bridge.zenoh.mirror import MirroredVehicle, ZenohMirror, zenoh_rates_hz
     from gcs_bridge.zenoh.session import ZenohOptions
+    from vehicle.sim import Vehicle
 
-    mirror = ZenohMirror(ZenohOptions(listen=(endpoint,)), 1, log=lambda t: None)
+    vehicle = Vehicle()
+    mirror = ZenohMirror(ZenohOptions(listen=(endpoint,)), [MirroredVehicle(VehicleIdentity(1, 1), vehicle)],
+                         log=lambda t: None)
     try:
-        assert mirror.start(None), "zenoh did not start"
+        assert mirror.start(), "zenoh did not start"
         ready.wait(30.0)
         for _ in range(200):   # the subscriber connects (zenoh retries with back-off) ...
-            if mirror._session.info.peers_zid():
+            if mirror.session.info.peers_zid():
                 break
             time.sleep(0.05)
         else:
             print("bench_zenoh: the subscriber process did not connect", file=sys.stderr)
         time.sleep(0.5)        # ... and declares its interest
-        us_put = bench_put(mirror._session, "mavquad/1/bench_put")
-        us_encode = bench_encode(mirror.messages.ctx)
+        us_put = bench_put(mirror.session, "mavquad/1/bench_put")
+        us_encode = bench_encode()
         sent: list = []
-        for topic, pub in list(mirror._publishers.items()):
-            mirror._publishers[topic] = _TimedPublisher(pub, topic, sent)
-        run_flight(args.latency_seconds, mirror)
+        publishers = mirror._declared.publishers   # a lone vehicle's: one per key, declared at start
+        for key, pub in list(publishers.items()):
+            publishers[key] = _TimedPublisher(pub, key.rsplit("/", 1)[-1], sent)
+        run_flight(vehicle, args.latency_seconds, mirror)
         time.sleep(0.5)
     finally:
         mirror.close()
