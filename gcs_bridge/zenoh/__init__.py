@@ -1,1 +1,1 @@
-"""The zenoh mirror: keys, payloads and commands, and the thin session shell around them."""
+"""The zenoh mirror: a sans-I/O core (keys, streams, payloads, commands, the swarm's columnar sample, core) and the thin session shell around it (mirror, session options)."""
