@@ -4,6 +4,7 @@
     python tools/zenoh_listen.py                      # vehicle 0's peer, tcp/127.0.0.1:7447
     python tools/zenoh_listen.py --instances 3        # vehicles 0..2 (peers on 7447..7449)
     python tools/zenoh_listen.py --router             # everything behind `mavquad router`
+    python tools/zenoh_listen.py --router --swarm     # only the swarm workers' columnar samples
     python tools/zenoh_listen.py --json --count 100   # raw samples, one JSON line each
 
 Needs only eclipse-zenoh (no mavquad import), so it doubles as an example of
@@ -87,7 +88,7 @@ class Row:
         )
 
 
-HEADER = (f"{'sysid':>5} {'live':>4} {'mode':>8} {'armed':>5} {'landed':>9} {'north_m':>8} {'east_m':>8} "
+HEADER = (f"{'id':>5} {'live':>4} {'mode':>8} {'armed':>5} {'landed':>9} {'north_m':>8} {'east_m':>8} "
           f"{'alt_m':>7} {'roll':>6} {'pitch':>6} {'yaw':>6} {'batt':>5} {'att_hz':>6} {'sim_s':>8} {'age_s':>5}  "
           "last message")
 
@@ -113,8 +114,11 @@ def _armed(hb: dict) -> str:
 
 
 def split_key(key: str) -> tuple[str, str] | None:
-    """'<prefix>/<sysid>/<topic>' -> (sysid, topic); 'cmd/ack' keeps its two parts."""
+    """'<prefix>/<id>/<topic>' -> (id, topic); 'cmd/ack' keeps its two parts;
+    '<prefix>/swarm/<worker>/state' -> (worker, 'swarm')."""
     parts = key.split("/")
+    if len(parts) >= 4 and parts[-3] == "swarm" and parts[-1] == "state":
+        return parts[-2], "swarm"
     if len(parts) >= 4 and parts[-2] == "cmd":
         return parts[-3], "cmd/" + parts[-1]
     if len(parts) >= 3:
@@ -122,10 +126,27 @@ def split_key(key: str) -> tuple[str, str] | None:
     return None
 
 
+def swarm_rows(doc: dict) -> list[tuple[str, dict[str, dict]]]:
+    """A columnar swarm sample -> per vehicle id, payloads shaped like its own keys'
+    (heartbeat's armed/mode/landed_state, attitude, and the altitude of local_position_ned)."""
+    out = []
+    for k, vid in enumerate(doc.get("vehicle_id", [])):
+        col = {name: values[k] for name, values in doc.items()}
+        t = col["time_boot_ms"]
+        out.append((str(vid), {
+            "heartbeat": {"armed": col["armed"], "mode": col["mode"], "landed_state": col["landed_state"]},
+            "attitude": {"roll": col["roll"], "pitch": col["pitch"], "yaw": col["yaw"], "time_boot_ms": t},
+            "local_position_ned": {"z": -col["relative_alt"] / 1000.0, "time_boot_ms": t},
+        }))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--prefix", default="mavquad", help="key prefix of the vehicles (default mavquad)")
     ap.add_argument("--key", default=None, help="key expression to follow (default <prefix>/**)")
+    ap.add_argument("--swarm", action="store_true",
+                    help="follow only <prefix>/swarm/*/state: one columnar sample per worker and period")
     ap.add_argument("--connect", action="append", metavar="EP", help="endpoint to connect to (repeatable)")
     ap.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh mode with --connect")
     ap.add_argument("--instances", type=int, default=1, help="without --connect: vehicles 0..N-1 on 7447+i")
@@ -136,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print every sample as a JSON line instead of the table")
     ap.add_argument("--interval", type=float, default=0.5, help="table refresh period, s")
     args = ap.parse_args(argv)
-    key = args.key or f"{args.prefix}/**"
+    key = args.key or (f"{args.prefix}/swarm/*/state" if args.swarm else f"{args.prefix}/**")
 
     mode, connect = endpoints(args)
     samples: queue.SimpleQueue = queue.SimpleQueue()
@@ -194,8 +215,8 @@ def _take(item: tuple, rows: dict[str, Row], as_json: bool, now: float) -> int:
     if parsed is None:
         return 0
     sysid, topic = parsed
-    row = rows.setdefault(sysid, Row())
     if kind == "alive":
+        row = rows.setdefault(sysid, Row())
         row.alive = value
         if as_json:
             print(json.dumps({"key": key, "alive": value}), flush=True)
@@ -206,8 +227,13 @@ def _take(item: tuple, rows: dict[str, Row], as_json: bool, now: float) -> int:
         payload = {"raw": value.decode("utf-8", "replace")}
     if as_json:
         print(json.dumps({"key": key, "payload": payload}), flush=True)
-    if isinstance(payload, dict):
-        row.update(topic, payload, now)
+    if topic == "swarm" and isinstance(payload, dict):
+        for vid, by_topic in swarm_rows(payload):
+            row = rows.setdefault(vid, Row())
+            for name, part in by_topic.items():
+                row.update(name, {**row.latest.get(name, {}), **part}, now)
+    elif isinstance(payload, dict):
+        rows.setdefault(sysid, Row()).update(topic, payload, now)
     return 1
 
 
