@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 from gcs_bridge.mavlink import telemetry
 from gcs_bridge.zenoh.columns import SwarmStateEncoder
@@ -55,6 +56,13 @@ ENCODING_JSON = "application/json"
 DEFAULT_PREFIX = "mavquad"
 SWARM_STATE_RATE_HZ = 10.0       # the columnar sample: 10 Hz of simulated time
 SWARM_STREAM = "swarm/state"     # its name in the scheduler (not a per-vehicle key)
+
+
+class Snapshots(Protocol):
+    """vehicle id -> its snapshot at ``now``: a dict, or a lazy lookup that takes
+    the snapshot only when asked (the core asks only for followed vehicles)."""
+
+    def __getitem__(self, vehicle_id: int) -> Snapshot: ...
 
 
 # ---- the items ------------------------------------------------------------------
@@ -273,7 +281,7 @@ class MirrorCore:
     def deadline(self) -> float | None:
         return self._scheduler.deadline()
 
-    def on_timer(self, now: float, snapshots: Mapping[int, Snapshot]) -> list[Sample]:
+    def on_timer(self, now: float, snapshots: Snapshots) -> list[Sample]:
         """The samples due at ``now``; ``snapshots[vehicle_id]`` is read only for
         followed vehicles (and for all of them when the swarm sample is followed)."""
         due = self._scheduler.due(now)
@@ -306,7 +314,7 @@ class MirrorCore:
                 counters[i].built += 1
         return samples
 
-    def _swarm_sample(self, snapshots: Mapping[int, Snapshot], out: list[Sample]) -> None:
+    def _swarm_sample(self, snapshots: Snapshots, out: list[Sample]) -> None:
         assert self.swarm_key is not None and self._swarm_encoder is not None
         if not self._matching[self.swarm_key]:
             self.counters["swarm_unsubscribed"] += 1
@@ -404,12 +412,12 @@ class MirrorCore:
             return (i,) if i in self._vehicles and self.keys.status(i) == key_expr else ()
         return tuple(i for i in self.vehicle_ids if key_matches(key_expr, self.keys.status(i)))
 
-    def status(self, vehicle_id: int, snapshot: Snapshot, mirror_counters: Mapping[str, int] = {}) -> Sample:
+    def status(self, vehicle_id: int, snapshot: Snapshot, mirror_counters: Mapping[str, int] | None = None) -> Sample:
         """The reply to a status query for one vehicle; ``mirror_counters`` are the
         shell's own (publish errors, dropped commands), reported alongside."""
         c = self._per_vehicle[vehicle_id]
         c.status_queries += 1
-        counters = {**self.vehicle_counters(vehicle_id), **self.counters, **mirror_counters}
+        counters = {**self.vehicle_counters(vehicle_id), **self.counters, **(mirror_counters or {})}
         identity = self._vehicles[vehicle_id].identity
         return Sample(self.keys.status(vehicle_id), dumps(status_payload(snapshot, identity, counters)))
 
