@@ -54,15 +54,68 @@ STOP_TIMEOUT_S = 10.0
 
 
 @dataclass
-class RunningVehicle:
-    instance: int
-    sysid: int
-    speed: float | None
+class RunningProcess:
+    """A mavquad command in its own process group, its output drained by a thread."""
+
     process: subprocess.Popen
     banner: list[str] = field(default_factory=list)     # lines up to and including the ready line
     lines: list[str] = field(default_factory=list)      # every line so far
     ready: threading.Event = field(default_factory=threading.Event)
     reader: threading.Thread | None = None
+
+    def _read(self) -> None:
+        """Drain the output for the process's whole life: a pipe nobody reads would
+        fill and stall its loop. Ends at EOF, when the process exits."""
+        assert self.process.stdout is not None
+        for raw in self.process.stdout:
+            line = raw.rstrip("\n")
+            self.lines.append(line)
+            if not self.ready.is_set():
+                self.banner.append(line)
+                if line.startswith(READY_PREFIX):
+                    self.ready.set()
+        self.ready.set()
+
+    def start_reading(self) -> None:
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        return bool(self.ready.wait(timeout_s) and self.process.poll() is None and self.banner[-1:]
+                    and self.banner[-1].startswith(READY_PREFIX))
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> tuple[int, str]:
+        """SIGTERM the process (a clean stop), SIGKILL its group if it hangs;
+        return (exit code, what it printed after the ready line)."""
+        proc = self.process
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(timeout=timeout_s)
+        if self.reader is not None:
+            self.reader.join(timeout_s)
+        return proc.returncode, "\n".join(self.lines[len(self.banner):])
+
+
+def spawn_mavquad(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-u", "-m", "gcs_bridge.cli", *args], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, errors="replace", start_new_session=True)
+
+
+@dataclass(kw_only=True)
+class RunningVehicle(RunningProcess):
+    instance: int
+    sysid: int
+    speed: float | None
 
     @property
     def gcs_port(self) -> int:
@@ -84,59 +137,21 @@ class RunningVehicle:
     def gcs_udpout(self) -> str:
         return f"udpout:127.0.0.1:{self.gcs_port}"
 
-    def _read(self) -> None:
-        """Drain the vehicle's output for its whole life: a pipe nobody reads would
-        fill and stall the vehicle's loop. Ends at EOF, when the vehicle exits."""
-        assert self.process.stdout is not None
-        for raw in self.process.stdout:
-            line = raw.rstrip("\n")
-            self.lines.append(line)
-            if not self.ready.is_set():
-                self.banner.append(line)
-                if line.startswith(READY_PREFIX):
-                    self.ready.set()
-        self.ready.set()
-
-    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> tuple[int, str]:
-        """SIGTERM the vehicle (a clean stop), SIGKILL its group if it hangs;
-        return (exit code, what it printed after the ready line)."""
-        proc = self.process
-        if proc.poll() is None:
-            try:
-                os.killpg(proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            proc.wait(timeout=timeout_s)
-        if self.reader is not None:
-            self.reader.join(timeout_s)
-        return proc.returncode, "\n".join(self.lines[len(self.banner):])
-
 
 def start_vehicle(instance: int, *, speed: float | str | None = 10, sysid: int | None = None,
                   extra: list[str] | None = None, zenoh: bool = False) -> RunningVehicle:
     """Start `mavquad run` and wait (bounded) for its ready line."""
-    cmd = [sys.executable, "-u", "-m", "gcs_bridge.cli", "run", "--instance", str(instance),
-           "--speed", "max" if speed is None else str(speed)]
+    cmd = ["run", "--instance", str(instance), "--speed", "max" if speed is None else str(speed)]
     if sysid is not None:
         cmd += ["--sysid", str(sysid)]
     if not zenoh:
         cmd.append("--no-zenoh")
     cmd += list(extra or [])
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            errors="replace", start_new_session=True)
-    vehicle = RunningVehicle(instance, sysid if sysid is not None else 1 + instance,
-                             None if speed is None else float(speed), proc)
-    vehicle.reader = threading.Thread(target=vehicle._read, daemon=True)
-    vehicle.reader.start()
-    if vehicle.ready.wait(START_TIMEOUT_S) and proc.poll() is None and vehicle.banner[-1:] \
-            and vehicle.banner[-1].startswith(READY_PREFIX):
+    vehicle = RunningVehicle(process=spawn_mavquad(cmd), instance=instance,
+                             sysid=sysid if sysid is not None else 1 + instance,
+                             speed=None if speed is None else float(speed))
+    vehicle.start_reading()
+    if vehicle.wait_ready(START_TIMEOUT_S):
         return vehicle
     code, _ = vehicle.stop()
     raise RuntimeError(f"mavquad run did not become ready (exit {code}):\n" + "\n".join(vehicle.lines))
@@ -155,6 +170,56 @@ def mavquad_vehicle():
     yield factory
     for v in started:
         v.stop()
+
+
+@dataclass(kw_only=True)
+class RunningSwarm(RunningProcess):
+    """`mavquad swarm` in its own process group; ``manifest`` is its manifest file, read."""
+
+    manifest_path: Path
+    manifest: dict = field(default_factory=dict)
+
+    @property
+    def vehicles(self) -> list[dict]:
+        return self.manifest["vehicles"]
+
+
+SWARM_START_TIMEOUT_S = 120.0
+
+
+def start_swarm(count: int, *, instance_base: int, manifest: Path, workers: int = 2, speed: float | str | None = 1,
+                extra: list[str] | None = None, zenoh: bool = False) -> RunningSwarm:
+    """Start `mavquad swarm` and wait (bounded) for its ready line, then read its manifest."""
+    cmd = ["swarm", "--count", str(count), "--instance-base", str(instance_base), "--workers", str(workers),
+           "--speed", "max" if speed is None else str(speed), "--manifest", str(manifest)]
+    if not zenoh:
+        cmd.append("--no-zenoh")
+    cmd += list(extra or [])
+    swarm = RunningSwarm(process=spawn_mavquad(cmd), manifest_path=manifest)
+    swarm.start_reading()
+    if swarm.wait_ready(SWARM_START_TIMEOUT_S):
+        import json
+
+        swarm.manifest = json.loads(manifest.read_text())
+        return swarm
+    code, _ = swarm.stop()
+    raise RuntimeError(f"mavquad swarm did not become ready (exit {code}):\n" + "\n".join(swarm.lines[-40:]))
+
+
+@pytest.fixture
+def mavquad_swarm(tmp_path):
+    """Factory fixture: ``mavquad_swarm(count, instance_base=..., workers=2, speed=1, extra=None, zenoh=False)``;
+    every swarm started is stopped at the end of the test."""
+    started: list[RunningSwarm] = []
+
+    def factory(count: int, **kwargs) -> RunningSwarm:
+        s = start_swarm(count, manifest=tmp_path / f"manifest-{len(started)}.json", **kwargs)
+        started.append(s)
+        return s
+
+    yield factory
+    for s in started:
+        s.stop(timeout_s=30.0)
 
 
 def _snapshot(**overrides) -> Snapshot:

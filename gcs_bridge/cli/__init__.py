@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import argparse
 
-from gcs_bridge.cli import bench, paper, router, run
+from gcs_bridge.cli import bench, paper, router, run, swarm
 
-SUBCOMMANDS = (run, router, paper, bench)
+SUBCOMMANDS = (run, swarm, router, paper, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -561,18 +561,23 @@ class MavlinkBridge:
         for endpoint in self.endpoints:
             endpoint.close()
 
-    def summary(self) -> str:
+    def totals(self) -> dict[str, int]:
+        """The counters of every vehicle and link, summed (the summary line's figures)."""
         nodes = [e.node for e in self.endpoints]
         links = [link for e in self.endpoints for link in e.links.values()]
+        return {
+            "in": sum(n.counters.received for n in nodes),
+            "bad": sum(n.counters.bad_frames for n in nodes),
+            "unknown": sum(n.counters.unknown_messages for n in nodes),
+            "foreign": sum(link.counters.foreign_in for link in links),
+            "out": sum(link.counters.frames_out for link in links),
+            "send_errors": sum(link.counters.send_errors for link in links),
+            "commands": sum(n.commands.counters.received for n in nodes),
+            "setpoints": sum(n.offboard.counters.accepted for n in nodes),
+            "setpoints_rejected": sum(n.offboard.counters.rejected for n in nodes),
+        }
+
+    def summary(self) -> str:
         count = len(self.endpoints)
-        return (
-            ("mavlink " if count == 1 else f"mavlink vehicles={count} ")
-            + f"in={sum(n.counters.received for n in nodes)} bad={sum(n.counters.bad_frames for n in nodes)} "
-            f"unknown={sum(n.counters.unknown_messages for n in nodes)} "
-            f"foreign={sum(link.counters.foreign_in for link in links)} "
-            f"out={sum(link.counters.frames_out for link in links)} "
-            f"send_errors={sum(link.counters.send_errors for link in links)} "
-            f"commands={sum(n.commands.counters.received for n in nodes)} "
-            f"setpoints={sum(n.offboard.counters.accepted for n in nodes)} "
-            f"setpoints_rejected={sum(n.offboard.counters.rejected for n in nodes)}"
-        )
+        return ("mavlink " if count == 1 else f"mavlink vehicles={count} ") + " ".join(
+            f"{name}={value}" for name, value in self.totals().items())
