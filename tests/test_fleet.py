@@ -167,3 +167,53 @@ def test_the_swarm_benchmark_reports_every_size_beside_the_single_vehicle():
     assert [row["n"] for row in result["swarm"]] == [1, 3]
     assert result["single_vehicle_step_us"] > 0.0
     assert all(row["vehicle_step_us"] > 0.0 and row["realtime_factor"] > 0.0 for row in result["swarm"])
+
+
+class _FleetScript:
+    """A runtime Port that submits commands to fleet vehicles at given simulated times."""
+
+    def __init__(self, fleet: Fleet, script):
+        self.fleet = fleet
+        self.script = sorted(script, key=lambda x: x[0])
+        self.i = 0
+
+    def deadline(self):
+        return self.script[self.i][0] if self.i < len(self.script) else None
+
+    def on_timer(self, sim):
+        while self.i < len(self.script) and self.script[self.i][0] <= sim.time_s + 1e-12:
+            _, k, cmd = self.script[self.i]
+            assert self.fleet.vehicle(k).submit(cmd).accepted
+            self.i += 1
+
+    def poll(self, sim, timeout_s):
+        return False
+
+    def close(self):
+        pass
+
+
+def _fleet_run(speed):
+    import hashlib
+
+    from vehicle.runtime import Runtime
+    from vehicle.sim import Wind
+
+    winds = [Wind(mean_ned_mps=(0.5, -0.3, 0.0), gust_std_mps=0.8, seed=40 + k) for k in range(4)]
+    fleet = Fleet(4, winds=winds)
+    script = [(0.1, 1, Arm()), (0.12, 3, Arm()), (0.2, 1, Takeoff(altitude_m=2.0)), (0.25, 3, Takeoff(altitude_m=3.0))]
+    script += [(1.0 + 0.05 * i, 1, SetpointCommand(Setpoint(velocity_mps=(1.0, 0.5, 0.0), yaw_rate_radps=0.3)))
+               for i in range(20)]
+    script.append((1.3, 1, SetMode(FlightMode.OFFBOARD)))
+    stats = Runtime(fleet, [_FleetScript(fleet, script)], speed=speed, duration_s=2.0).run()
+    assert stats.sim_time_s == pytest.approx(2.0)
+    digest = hashlib.sha256(np.array(fleet.state).tobytes()).hexdigest()
+    return digest, fleet
+
+
+def test_a_swarm_is_bit_identical_at_1x_10x_and_free_running():
+    runs = {speed: _fleet_run(speed) for speed in (1.0, 10.0, None)}
+    assert len({digest for digest, _ in runs.values()}) == 1
+    fleet = runs[None][1]
+    assert fleet.vehicle(1).snapshot().mode is FlightMode.OFFBOARD
+    assert fleet.vehicle(3).snapshot().altitude_m > 1.0 and not fleet.vehicle(0).snapshot().armed

@@ -232,3 +232,49 @@ def test_a_worker_that_dies_stops_the_swarm_with_a_clear_message(mavquad_swarm):
     assert code == 1, out
     assert "worker 1" in out and "died" in out and "the swarm stopped" in out, out
     assert "mavquad swarm: 20 vehicles on 2 workers" in out            # the summary, from the survivor
+
+
+def _zenoh_listen(connect: list[str], key: str, duration_s: float) -> subprocess.Popen:
+    """tools/zenoh_listen.py in another process: every sample as a JSON line."""
+    args = [sys.executable, "-u", "tools/zenoh_listen.py", "--json", "--key", key, "--duration", str(duration_s)]
+    for ep in connect:
+        args += ["--connect", ep]
+    return subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def _samples(proc: subprocess.Popen, timeout_s: float = 60.0) -> list[dict]:
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    import json
+
+    return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+
+
+def test_zenoh_wildcard_and_the_columnar_sample_carry_every_vehicle(mavquad_swarm):
+    swarm = mavquad_swarm(30, instance_base=420, workers=2, speed=1, zenoh=True)
+    endpoints = [ep for w in swarm.manifest["workers"] for ep in w["zenoh_listen"]]
+    assert len(endpoints) == 2                                   # one session per worker
+    ids = {int(v["zenoh_key"].rsplit("/", 1)[1]) for v in swarm.vehicles}
+    assert ids == set(range(421, 451))                           # the key chunk is 1 + instance
+    wildcard = _zenoh_listen(endpoints, "mavquad/*/attitude", 4.0)
+    columns = _zenoh_listen(endpoints, "mavquad/swarm/*/state", 4.0)
+    attitude = _samples(wildcard)
+    state = _samples(columns)
+    assert {int(s["key"].split("/")[1]) for s in attitude if "payload" in s} == ids
+    assert all(s["payload"]["network"] == 1 for s in attitude if "payload" in s)   # instances 420.. are network 1
+    per_worker = {}
+    for s in state:
+        if "payload" in s:
+            per_worker[s["key"]] = s["payload"]
+    assert set(per_worker) == {"mavquad/swarm/w0/state", "mavquad/swarm/w1/state"}
+    carried = sorted(i for p in per_worker.values() for i in p["vehicle_id"])
+    assert carried == sorted(ids)
+    for p in per_worker.values():
+        n = len(p["vehicle_id"])
+        assert all(len(column) == n for column in p.values() if isinstance(column, list))
+        assert p["sysid"] == [i - 254 for i in p["vehicle_id"]]      # sysid 1 + instance % 254, in network 1
