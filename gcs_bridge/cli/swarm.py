@@ -39,7 +39,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description=__doc__.split("\n\n")[0])
     p.add_argument("--count", type=int, required=True, metavar="N", help="number of vehicles")
     p.add_argument("--workers", type=int, default=None, metavar="W",
-                   help="worker processes (or Ray actors), each stepping a batch (default: one per core)")
+                   help="worker processes (or Ray actors), each stepping a batch "
+                        "(default: one per core, at most one per 100 vehicles)")
     p.add_argument("--speed", type=_speed, default=1.0, metavar="K|max",
                    help="simulated seconds per wall second, or 'max' (default 1)")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="stop after S simulated seconds")
@@ -66,6 +67,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _fail(text: str) -> int:
     print(f"mavquad swarm: {text}", file=sys.stderr, flush=True)
     return 2
+
+
+VEHICLES_PER_WORKER_MIN = 100   # below this a worker's fixed cost per step outweighs a second core
+
+
+def default_workers(count: int) -> int:
+    """One worker per core, but no more than one per VEHICLES_PER_WORKER_MIN vehicles:
+    every worker pays a fixed cost per physics step (numpy's per-call overhead,
+    about 0.4 ms here), which a small batch does not amortize."""
+    return max(1, min(os.cpu_count() or 1, -(-count // VEHICLES_PER_WORKER_MIN)))
 
 
 def plan_workers(instances: list[int], workers: int) -> list[list[int]]:
@@ -102,7 +113,7 @@ def swarm_command(args: argparse.Namespace) -> int:
     if not 0 <= args.instance_base or args.instance_base + args.count > MAX_INSTANCES:
         return _fail(f"instances {args.instance_base}..{args.instance_base + args.count - 1} do not fit the layout "
                      f"(0..{MAX_INSTANCES - 1} per host)")
-    workers = args.workers or os.cpu_count() or 1
+    workers = args.workers if args.workers is not None else default_workers(args.count)
     if workers < 1:
         return _fail(f"--workers must be at least 1, got {workers}")
     workers = min(workers, args.count)
@@ -143,6 +154,8 @@ def swarm_command(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         return _fail(str(exc))
+    for sig in previous:    # ray.init replaces SIGTERM's handler with one that exits at once: ours again
+        signal.signal(sig, on_signal)
     print(f"mavquad swarm: {args.count} vehicles (instances {instances[0]}..{instances[-1]}) on {len(specs)} "
           f"{'Ray actors' if backend == 'ray' else 'worker processes'}, speed "
           f"{'max' if args.speed is None else f'{args.speed:g}x'}", flush=True)
