@@ -391,7 +391,7 @@ def test_a_flood_of_bad_setpoints_gives_one_text_per_second_with_a_count(node, v
 
 
 def test_global_int_setpoint_projects_around_home(node, vehicle):
-    lat = int(round((CTX.home_lat_deg + math.degrees(100.0 / 6378137.0)) * 1e7))
+    lat = 473986413            # 100 m north of PX4 SITL's home on PX4's projection (test_geodesy's point)
     msg = wire(mavlink2.MAVLink_set_position_target_global_int_message(
         0, SYSID, 1, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, POS_ONLY | 0x400,
         lat, int(round(CTX.home_lon_deg * 1e7)), 15.0, 0, 0, 0, 0, 0, 0, 0, 0))

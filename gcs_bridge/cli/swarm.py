@@ -148,12 +148,17 @@ def swarm_command(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     wall0 = time.monotonic()
+    local_ray = args.ray == "local"
+    if local_ray:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
         workers_ = place_workers(swarm_worker, specs, backend=backend, **options)
     except PlacementError as exc:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         return _fail(str(exc))
+    if local_ray:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     for sig in previous:    # ray.init replaces SIGTERM's handler with one that exits at once: ours again
         signal.signal(sig, on_signal)
     print(f"mavquad swarm: {args.count} vehicles (instances {instances[0]}..{instances[-1]}) on {len(specs)} "

@@ -17,7 +17,7 @@ What is read from a setpoint message:
   body-frame offsets. Anything else is rejected.
   For SET_POSITION_TARGET_GLOBAL_INT: GLOBAL_INT (5) / GLOBAL (0) altitude
   AMSL, GLOBAL_RELATIVE_ALT_INT (6) / GLOBAL_RELATIVE_ALT (3) above home;
-  latitude/longitude are projected to local NED around home (flat earth).
+  latitude/longitude are projected to local NED around home (PX4's map projection).
   Terrain frames are rejected (no terrain model).
 
 Rejected here (counted; a rate-limited STATUSTEXT says why; nothing is

@@ -14,9 +14,9 @@ Two sans-I/O pieces, no sockets and no clock:
 Message objects are returned unpacked: a link packs them with its own
 ``MAVLink`` instance (sequence numbers, signing) when it sends them.
 
-Geodesy is flat-earth around the home position (``TelemetryContext``), which is
-what PX4 SITL does for small distances; it is good to centimetres within a few
-kilometres of home.
+Positions are projected around the home position (``TelemetryContext``) as
+PX4 projects them (:mod:`gcs_bridge.mavlink.geodesy`: azimuthal equidistant on
+a 6 371 km sphere), so a ground station sees what PX4 would report.
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ from dataclasses import dataclass, field, replace
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs_bridge.mavlink.geodesy import MapReference, project, reproject
+
 from vehicle.interface import FlightMode, Snapshot
 
-EARTH_RADIUS_M = 6378137.0  # WGS-84 equatorial radius; flat-earth projection scale
 
 # PX4 SITL's default home (Zurich Irchel park), so logs and screenshots look familiar.
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
@@ -78,6 +79,7 @@ class TelemetryContext:
     home_alt_m: float = DEFAULT_HOME[2]     # AMSL
     comm: CommStats = field(default_factory=CommStats)
     instance: int | None = None
+    map_ref: MapReference = field(init=False, repr=False, compare=False)    # home, for the projection
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 255:
@@ -88,6 +90,7 @@ class TelemetryContext:
             raise ValueError(f"home ({self.home_lat_deg}, {self.home_lon_deg}) is not a latitude/longitude")
         if not math.isfinite(self.home_alt_m):
             raise ValueError(f"home altitude must be finite, got {self.home_alt_m}")
+        object.__setattr__(self, "map_ref", MapReference.at(self.home_lat_deg, self.home_lon_deg))
 
     @property
     def vehicle_id(self) -> int:
@@ -104,17 +107,13 @@ class TelemetryContext:
 
 
 def lat_lon_from_ned(ctx: TelemetryContext, north_m: float, east_m: float) -> tuple[float, float]:
-    """Flat-earth: a local NED offset from home -> latitude, longitude in degrees."""
-    lat = ctx.home_lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
-    lon = ctx.home_lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(ctx.home_lat_deg))))
-    return lat, lon
+    """A local NED offset from home -> latitude, longitude in degrees, as PX4 reports it."""
+    return reproject(ctx.map_ref, north_m, east_m)
 
 
 def ned_from_lat_lon(ctx: TelemetryContext, lat_deg: float, lon_deg: float) -> tuple[float, float]:
     """Inverse of :func:`lat_lon_from_ned` (for SET_POSITION_TARGET_GLOBAL_INT)."""
-    north = math.radians(lat_deg - ctx.home_lat_deg) * EARTH_RADIUS_M
-    east = math.radians(lon_deg - ctx.home_lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(ctx.home_lat_deg))
-    return north, east
+    return project(ctx.map_ref, lat_deg, lon_deg)
 
 
 def _e7(deg: float) -> int:

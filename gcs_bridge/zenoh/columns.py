@@ -21,7 +21,7 @@ landed_state      ON_GROUND, IN_AIR, TAKEOFF, LANDING
 ================  =======================================================
 
 The numbers are the ones the per-vehicle keys and MAVLink carry for the same
-instant: the same flat-earth geodesy around each vehicle's home, the same
+instant: the same geodesy (PX4's projection) around each vehicle's home, the same
 rounding (half to even), clamping and float32 rounding as the encoders in
 ``gcs_bridge.mavlink.telemetry`` -- computed over arrays instead of one
 pymavlink message per vehicle (a test holds the two equal).
@@ -29,15 +29,16 @@ pymavlink message per vehicle (a test holds the two equal).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
 
-from gcs_bridge.mavlink.telemetry import EARTH_RADIUS_M, TelemetryContext
+from gcs_bridge.mavlink.geodesy import reproject
+from gcs_bridge.mavlink.telemetry import TelemetryContext
 from gcs_bridge.zenoh.keys import VehicleIdentity
 from gcs_bridge.zenoh.payloads import dumps
 from vehicle.interface import Snapshot
+from vehicle.mathns import ARRAY, stack
 
 SWARM_FIELDS: tuple[str, ...] = (
     "vehicle_id", "sysid", "network", "time_boot_ms",
@@ -69,8 +70,7 @@ class SwarmStateEncoder:
         self._home_lat_deg = np.array([c.home_lat_deg for c in contexts])
         self._home_lon_deg = np.array([c.home_lon_deg for c in contexts])
         self._home_alt_m = np.array([c.home_alt_m for c in contexts])
-        # as telemetry.lat_lon_from_ned computes it, with math's cos (numpy's may differ in the last bit)
-        self._east_m_per_rad = np.array([EARTH_RADIUS_M * math.cos(math.radians(c.home_lat_deg)) for c in contexts])
+        self._map_refs = stack([c.map_ref for c in contexts])      # each vehicle's home, as arrays
 
     def columns(self, snapshots: Sequence[Snapshot]) -> dict[str, np.ndarray | list]:
         """The sample's fields, each an array (or list of names) of length ``count``."""
@@ -79,8 +79,7 @@ class SwarmStateEncoder:
         north, east, down = _rows([s.position_ned_m for s in snapshots])
         vn, ve, vd = _rows([s.velocity_ned_mps for s in snapshots])
         roll, pitch, yaw = _rows([(s.roll_rad, s.pitch_rad, s.yaw_rad) for s in snapshots])
-        lat = self._home_lat_deg + np.degrees(north / EARTH_RADIUS_M)
-        lon = self._home_lon_deg + np.degrees(east / self._east_m_per_rad)
+        lat, lon = reproject(self._map_refs, north, east, ARRAY)   # the geodesy of GLOBAL_POSITION_INT
         return {
             "vehicle_id": self._vehicle_id,
             "sysid": self._sysid,
