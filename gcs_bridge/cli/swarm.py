@@ -148,19 +148,29 @@ def swarm_command(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     wall0 = time.monotonic()
+    # A local Ray's daemons (GCS server, raylet) are this process's children, in its
+    # process group: a SIGTERM to the group would kill them under the workers before
+    # these report. Started with SIGTERM blocked, they inherit the mask and leave the
+    # stop to us (ray.shutdown still ends them, with SIGKILL after its 1 s grace).
     local_ray = args.ray == "local"
     if local_ray:
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
         workers_ = place_workers(swarm_worker, specs, backend=backend, **options)
-    except PlacementError as exc:
+    except BaseException as exc:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        return _fail(str(exc))
+        if local_ray:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+        if isinstance(exc, PlacementError):
+            return _fail(str(exc))
+        raise
+    # ray.init replaced SIGTERM's handler with one that exits at once: ours again,
+    # before unblocking, so a SIGTERM that came meanwhile is a clean stop
+    for sig in previous:
+        signal.signal(sig, on_signal)
     if local_ray:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
-    for sig in previous:    # ray.init replaces SIGTERM's handler with one that exits at once: ours again
-        signal.signal(sig, on_signal)
     print(f"mavquad swarm: {args.count} vehicles (instances {instances[0]}..{instances[-1]}) on {len(specs)} "
           f"{'Ray actors' if backend == 'ray' else 'worker processes'}, speed "
           f"{'max' if args.speed is None else f'{args.speed:g}x'}", flush=True)
