@@ -217,3 +217,17 @@ def test_a_swarm_is_bit_identical_at_1x_10x_and_free_running():
     fleet = runs[None][1]
     assert fleet.vehicle(1).snapshot().mode is FlightMode.OFFBOARD
     assert fleet.vehicle(3).snapshot().altitude_m > 1.0 and not fleet.vehicle(0).snapshot().armed
+
+
+def test_the_compiled_plant_step_gives_the_numpy_step_bit_for_bit():
+    pytest.importorskip("numba")
+    heavy = dataclasses.replace(DEFAULT_AIRFRAME, mass_kg=0.7)
+    fleets = [Fleet(3, [DEFAULT_AIRFRAME, heavy, DEFAULT_AIRFRAME], compiled=c) for c in (True, False)]
+    for fleet in fleets:
+        for k in (0, 1):
+            fleet.vehicle(k).submit(Arm())
+            fleet.vehicle(k).submit(Takeoff(altitude_m=2.0 + k))
+        fleet.run_for(3.0)
+    a, b = (np.array(f.state) for f in fleets)
+    assert np.array_equal(a, b)
+    assert fleets[0].vehicle(1).snapshot().altitude_m > 1.5

@@ -18,7 +18,6 @@ spin clockwise seen from above.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -103,9 +102,10 @@ class ReducedInputs(NamedTuple):
     u4_nm: Any
 
 
-@dataclass(frozen=True, slots=True)
-class PlantParams:
-    """Constants of the equations, precomputed once from an Airframe."""
+class PlantParams(NamedTuple):
+    """Constants of the equations, precomputed once from an Airframe. A NamedTuple,
+    like the state and the inputs, so a compiler (numba, for a fleet) can take
+    the equations as they are."""
 
     inv_mass: float
     gravity: float

@@ -45,6 +45,7 @@ from vehicle.dynamics import (
     rk4_step,
 )
 from vehicle.events import EventLog
+from vehicle.fleet_kernel import make_kernel, param_matrix
 from vehicle.guidance import Guidance, Watch, shape_reference, wake
 from vehicle.interface import Battery, Command, CommandResult, Event, Severity, Snapshot
 from vehicle.mathns import ARRAY, stack
@@ -64,7 +65,10 @@ class Fleet:
                  params: Sequence[ParameterStore] | None = None, *,
                  physics_rate_hz: float = 1000.0, control_rate_hz: float = 250.0,
                  seeds: Sequence[int] | None = None, winds: Sequence[Wind] | None = None,
-                 body_drag: bool = True, initial_yaw_rad: Sequence[float] | None = None) -> None:
+                 body_drag: bool = True, initial_yaw_rad: Sequence[float] | None = None,
+                 compiled: bool | None = None) -> None:
+        """``compiled``: step the plant with the numba kernel (vehicle.fleet_kernel);
+        None uses it when numba is installed. The numbers are the same either way."""
         if n < 1:
             raise ValueError(f"a fleet needs at least one vehicle, got n={n}")
         afs = [airframes] * n if isinstance(airframes, Airframe) else list(airframes)
@@ -83,8 +87,16 @@ class Fleet:
                                         for col in zip(*(initial_state(y) for y in yaws))]
         solo_params = [PlantParams.from_airframe(af, body_drag=body_drag) for af in afs]
         if any(p.body_drag for p in solo_params):   # one formula for all: zero drag where none
-            solo_params = [dataclasses.replace(p, body_drag=True) for p in solo_params]
+            solo_params = [p._replace(body_drag=True) for p in solo_params]
         self.plant_params = stack(solo_params)
+        self._kernel = make_kernel() if compiled is None or compiled else None
+        if compiled and self._kernel is None:
+            raise ValueError("compiled=True needs numba: pip install -e '.[fast]'")
+        if self._kernel is not None:
+            self._param_matrix = param_matrix(self.plant_params, n)
+            self._body_drag = bool(self.plant_params.body_drag)
+            self._s_in = np.empty((PlantIndex.SIZE, n))
+            self._s_out = np.empty((PlantIndex.SIZE, n))
         self.constants = stack([ControlConstants.from_airframe(af) for af in afs])
         motor = [af.motor_coefficients for af in afs]
         self._motor = tuple(np.array(c) if len(set(c)) > 1 else c[0] for c in zip(*motor))
@@ -154,8 +166,14 @@ class Fleet:
             gusts = [w.update(self.dt_s) for w in self.winds]
             self.wind_ned = [np.array(c) for c in zip(*gusts)]
         v, w = self.voltages, self.wind_ned
-        inputs = PlantInputs(v[0], v[1], v[2], v[3], w[0], w[1], w[2])
-        s = rk4_step(plant_derivative, self.state, inputs, self.plant_params, self.dt_s)
+        if self._kernel is not None:
+            np.stack(self.state, out=self._s_in)
+            self._kernel(self._s_in, np.array(v), np.array(w), self._param_matrix, self._body_drag, self.dt_s,
+                         self._s_out)
+            s = list(self._s_out)
+        else:
+            inputs = PlantInputs(v[0], v[1], v[2], v[3], w[0], w[1], w[2])
+            s = rk4_step(plant_derivative, self.state, inputs, self.plant_params, self.dt_s)
         self.state = ground_contact(normalize_quaternion(s, ARRAY), ARRAY)
         self._steps += 1
 

@@ -77,19 +77,21 @@ ARRAY = Array()
 
 
 def stack(records: list):
-    """One record of arrays from records of floats (frozen dataclasses of the same type,
-    nested ones included): field f of the result holds every record's f, in order. A
-    field equal in every record stays a plain value (numpy broadcasts it, for less work)."""
+    """One record of arrays from records of floats (frozen dataclasses or NamedTuples of
+    one type, nested ones included): field f of the result holds every record's f, in
+    order. A field equal in every record stays a plain value (numpy broadcasts it, for
+    less work)."""
     from dataclasses import fields, is_dataclass
 
     first = records[0]
+    names = first._fields if isinstance(first, tuple) else [f.name for f in fields(first)]
     values = {}
-    for f in fields(first):
-        column = [getattr(r, f.name) for r in records]
-        if is_dataclass(column[0]):
-            values[f.name] = stack(column)
+    for name in names:
+        column = [getattr(r, name) for r in records]
+        if is_dataclass(column[0]) or (isinstance(column[0], tuple) and hasattr(column[0], "_fields")):
+            values[name] = stack(column)
         elif all(c == column[0] for c in column):
-            values[f.name] = column[0]
+            values[name] = column[0]
         else:
-            values[f.name] = np.array(column, dtype=float)
+            values[name] = np.array(column, dtype=float)
     return type(first)(**values)
