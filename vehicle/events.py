@@ -27,3 +27,23 @@ class EventLog:
             return [], self._count
         first = self._count - len(self._log)
         return list(self._log)[max(0, cursor - first):], self._count
+
+
+class ModeEvents:
+    """One vehicle's events: what its flight modes queued, moved into an :class:`EventLog`
+    when a reader asks, and one reader's cursor kept for :meth:`drain`."""
+
+    def __init__(self, modes) -> None:
+        self._modes = modes
+        self._log = EventLog()
+        self._drained_upto = 0
+
+    def since(self, cursor: int) -> tuple[list[Event], int]:
+        if self._modes.events:
+            self._log.extend(self._modes.events)
+            self._modes.events = []
+        return self._log.since(cursor)
+
+    def drain(self) -> list[Event]:
+        events, self._drained_upto = self.since(self._drained_upto)
+        return events

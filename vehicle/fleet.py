@@ -44,21 +44,21 @@ from vehicle.dynamics import (
     plant_derivative,
     rk4_step,
 )
-from vehicle.events import EventLog
+from vehicle.events import ModeEvents
 from vehicle.fleet_kernel import make_kernel, param_matrix
 from vehicle.guidance import Guidance, Watch, shape_reference, wake
 from vehicle.interface import Battery, Command, CommandResult, Event, Severity, Snapshot
 from vehicle.mathns import ARRAY, stack
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
-from vehicle.sim import Wind, build_snapshot, check_motor_index, initial_state, step_sizes
+from vehicle.sim import SteppedTime, Wind, build_snapshot, check_motor_index, initial_state, step_sizes
 
 _GUIDANCE_FIELDS = tuple(f.name for f in dataclasses.fields(Guidance))
 _WATCH_FIELDS = tuple(f.name for f in dataclasses.fields(Watch))
 _GAIN_FIELDS = tuple(f.name for f in dataclasses.fields(Gains))
 
 
-class Fleet:
+class Fleet(SteppedTime):
     """N vehicles stepped together. Single-threaded, like :class:`~vehicle.sim.Vehicle`."""
 
     def __init__(self, n: int, airframes: Airframe | Sequence[Airframe] = DEFAULT_AIRFRAME,
@@ -135,20 +135,6 @@ class Fleet:
         self._vehicles = [FleetVehicle(self, k, afs[k], stores[k], solo_params[k]) for k in range(n)]
         self._matrix_step = -1
         self._matrix: np.ndarray | None = None
-
-    # ---- time (the runtime paces this like one vehicle) ----
-
-    @property
-    def time_s(self) -> float:
-        return self._steps * self.dt_s
-
-    @property
-    def steps(self) -> int:
-        return self._steps
-
-    @property
-    def steps_per_control(self) -> int:
-        return self._ratio
 
     def vehicle(self, k: int) -> FleetVehicle:
         return self._vehicles[k]
@@ -282,8 +268,7 @@ class FleetVehicle:
         self.params = params
         self.modes = FlightModes(params, on_dirty=lambda: fleet._mark_dirty(index))
         self._plant_params = plant_params
-        self._events = EventLog()
-        self._drained_upto = 0
+        self._events = ModeEvents(self.modes)
         self._snapshot: Snapshot | None = None
         self._snapshot_step = -1
 
@@ -317,14 +302,10 @@ class FleetVehicle:
         return self.modes.submit(command, self.fleet.time_s, self.estimate())
 
     def events_since(self, cursor: int) -> tuple[list[Event], int]:
-        if self.modes.events:
-            self._events.extend(self.modes.events)
-            self.modes.events = []
         return self._events.since(cursor)
 
     def drain_events(self) -> list[Event]:
-        events, self._drained_upto = self.events_since(self._drained_upto)
-        return events
+        return self._events.drain()
 
     def fail_motor(self, index: int) -> None:
         """Failure injection: motor 1..4 stops receiving voltage."""

@@ -16,7 +16,7 @@ from vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from vehicle.battery import battery_current_a, battery_voltage_v, remaining_fraction
 from vehicle.control import Controller, ControlOutput, Gains
 from vehicle.dynamics import PlantIndex, PlantInputs, PlantState, euler_from_quaternion, quaternion_from_euler
-from vehicle.events import EVENT_LOG_LEN, EventLog  # noqa: F401  (EVENT_LOG_LEN: for readers)
+from vehicle.events import EVENT_LOG_LEN, ModeEvents  # noqa: F401  (EVENT_LOG_LEN: for readers)
 from vehicle.interface import Battery, Command, CommandResult, Counters, Event, FlightMode, Severity, Snapshot
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
@@ -45,7 +45,28 @@ class Wind:
         return self.mean  # type: ignore[return-value]
 
 
-class Vehicle:
+class SteppedTime:
+    """Simulated time as a count of fixed physics steps (``_steps``, ``dt_s``), with a
+    control step every ``_ratio`` of them: what the runtime reads of a Vehicle or a Fleet."""
+
+    _steps: int
+    dt_s: float
+    _ratio: int
+
+    @property
+    def time_s(self) -> float:
+        return self._steps * self.dt_s
+
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    @property
+    def steps_per_control(self) -> int:
+        return self._ratio
+
+
+class Vehicle(SteppedTime):
     """One quadrotor. Single-threaded: call everything from the loop that steps it.
 
     Each control step: modes -> controller -> ESC (given the battery's voltage and
@@ -79,22 +100,7 @@ class Vehicle:
         self._current_a = 0.0
         self._snapshot: Snapshot | None = None
         self._snapshot_step = -1
-        self._events = EventLog()
-        self._drained_upto = 0
-
-    # ---- time ----
-
-    @property
-    def time_s(self) -> float:
-        return self._steps * self.dt_s
-
-    @property
-    def steps(self) -> int:
-        return self._steps
-
-    @property
-    def steps_per_control(self) -> int:
-        return self._ratio
+        self._events = ModeEvents(self.modes)
 
     # ---- the small interface ----
 
@@ -106,15 +112,11 @@ class Vehicle:
         """Events numbered ``cursor`` and later, and the cursor to pass next time.
         Start from 0. A reader more than EVENT_LOG_LEN events behind gets the
         newest EVENT_LOG_LEN only."""
-        if self.modes.events:
-            self._events.extend(self.modes.events)
-            self.modes.events = []
         return self._events.since(cursor)
 
     def drain_events(self) -> list[Event]:
         """Events since the last drain_events (one reader's cursor, kept here)."""
-        events, self._drained_upto = self.events_since(self._drained_upto)
-        return events
+        return self._events.drain()
 
     def fail_motor(self, index: int) -> None:
         """Failure injection: motor 1..4 stops receiving voltage."""
