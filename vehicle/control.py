@@ -211,13 +211,16 @@ def mix(u1, u2, u3, u4, k_thrust, k_drag, speed_sq_min, speed_sq_max, ns=SCALAR)
     # yaw parts: 1 and 3 clockwise (negative yaw torque), 2 and 4 counter-clockwise
     cw, ccw = -0.25 * c, 0.25 * c
     yw = (cw, ccw, cw, ccw)
-    k_yaw = 1.0
-    for x, y in zip(rp, yw):
-        s = base + x
-        y_safe = ns.where(y != 0.0, y, 1.0)
-        room = ns.where((y > 0.0) & (s + y > speed_sq_max), ns.maximum(0.0, (speed_sq_max - s) / y_safe),
-                        ns.where((y < 0.0) & (s + y < speed_sq_min), ns.maximum(0.0, (speed_sq_min - s) / y_safe), 1.0))
-        k_yaw = ns.minimum(k_yaw, room)
+    # yaw scaled by the largest k in [0, 1] that keeps every rotor in range: the pair
+    # that speeds up must stay below the top, the pair that slows down above the bottom
+    s1, s2, s3, s4 = (base + x for x in rp)
+    q = abs(ccw)
+    ccw_up = c > 0.0
+    up = ns.where(ccw_up, ns.maximum(s2, s4), ns.maximum(s1, s3))
+    down = ns.where(ccw_up, ns.minimum(s1, s3), ns.minimum(s2, s4))
+    q_safe = ns.where(q > 0.0, q, 1.0)
+    k_yaw = ns.where(q > 0.0, ns.clip(ns.minimum((speed_sq_max - up) / q_safe, (down - speed_sq_min) / q_safe),
+                                      0.0, 1.0), 1.0)
     out = tuple(ns.clip(base + x + k_yaw * y, speed_sq_min, speed_sq_max) for x, y in zip(rp, yw))
     return MixerOutput(out, attitude_saturated, k_yaw < 1.0)  # type: ignore[arg-type]
 

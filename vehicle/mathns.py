@@ -34,13 +34,9 @@ class Scalar:
     def where(cond, a, b):
         return a if cond else b
 
-    @staticmethod
-    def minimum(a, b):
-        return a if a < b else b
-
-    @staticmethod
-    def maximum(a, b):
-        return a if a > b else b
+    # the builtins are C: cheaper than a Python-level select, the same for finite numbers
+    minimum = staticmethod(min)
+    maximum = staticmethod(max)
 
     @staticmethod
     def clip(x, lo, hi):

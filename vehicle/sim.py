@@ -93,6 +93,7 @@ class Vehicle(SteppedTime):
         self._gains: Gains | None = None
         self._output: ControlOutput | None = None
         self._voltages = (0.0, 0.0, 0.0, 0.0)
+        self._inputs: PlantInputs | None = None     # the plant's inputs until the next control step
         # feedback into the ESC, as explicit inputs of each control step
         self.motor_health = [1.0, 1.0, 1.0, 1.0]    # 0 = failed motor (no voltage reaches it)
         self.supply_voltage_v = airframe.voltage_max_v
@@ -128,9 +129,12 @@ class Vehicle(SteppedTime):
         """Advance one physics step (running the controller first when it is due)."""
         if self._steps % self._ratio == 0:
             self._control()
-        self._wind_now = self.wind.update(self.dt_s)
-        v = self._voltages
-        self.plant.step(PlantInputs(v[0], v[1], v[2], v[3], *self._wind_now))
+        wind = self.wind.update(self.dt_s)
+        if wind is not self._wind_now or self._inputs is None:   # inputs change at the control rate
+            v = self._voltages
+            self._inputs = PlantInputs(v[0], v[1], v[2], v[3], *wind)
+            self._wind_now = wind
+        self.plant.step(self._inputs)
         self._steps += 1
 
     def run_for(self, duration_s: float) -> None:
@@ -159,6 +163,7 @@ class Vehicle(SteppedTime):
             cmds = self._output.rotor_speed_cmd_radps
         self._voltages = esc_inputs(af, cmds, supply_voltage_v=self.supply_voltage_v,
                                     motor_health=self.motor_health)[:4]
+        self._inputs = None
         # the battery under this load; the ESC cannot give the motors more than it has
         v_batt = battery_voltage_v(self._consumed_mah, self._current_a, af.cells, af.capacity_mah)
         self._current_a = battery_current_a(self._voltages, self.plant.state[PlantIndex.MOTOR_SPEEDS],
