@@ -231,3 +231,30 @@ def test_the_compiled_plant_step_gives_the_numpy_step_bit_for_bit():
     a, b = (np.array(f.state) for f in fleets)
     assert np.array_equal(a, b)
     assert fleets[0].vehicle(1).snapshot().altitude_m > 1.5
+
+
+def test_the_compiled_solo_plant_step_gives_the_python_step_bit_for_bit():
+    pytest.importorskip("numba")
+    from vehicle.plant import FullPlant
+
+    vehicles = [Vehicle(), Vehicle()]
+    vehicles[1].plant = FullPlant(DEFAULT_AIRFRAME, vehicles[1].plant.state, dt_s=vehicles[1].dt_s, compiled=False)
+    assert vehicles[0].plant._kernel is not None and vehicles[1].plant._kernel is None
+    for v in vehicles:
+        v.submit(Arm())
+        v.submit(Takeoff(altitude_m=3.0))
+        v.run_for(4.0)
+    assert vehicles[0].plant.state == vehicles[1].plant.state
+    assert vehicles[0].snapshot().altitude_m > 2.5
+
+
+def test_the_generated_kernel_spells_out_every_state_and_parameter_field():
+    from vehicle.dynamics import PlantParams, PlantState
+    from vehicle.plant_kernel import generate
+
+    source = generate()
+    n = len(PlantState._fields)
+    assert f"S[{n - 1}, i]" in source and f"S[{n}, i]" not in source
+    for j, name in enumerate(PlantParams._fields):     # every parameter by its index; the flag by name
+        assert (f"PM[{j}, i]" in source) == (name != "body_drag")
+    compile(source, "<kernel>", "exec")

@@ -45,7 +45,7 @@ from vehicle.dynamics import (
     rk4_step,
 )
 from vehicle.events import ModeEvents
-from vehicle.fleet_kernel import make_kernel, param_matrix
+from vehicle.plant_kernel import fleet_kernel, param_matrix
 from vehicle.guidance import Guidance, Watch, shape_reference, wake
 from vehicle.interface import Battery, Command, CommandResult, Event, Severity, Snapshot
 from vehicle.mathns import ARRAY, stack
@@ -67,7 +67,7 @@ class Fleet(SteppedTime):
                  seeds: Sequence[int] | None = None, winds: Sequence[Wind] | None = None,
                  body_drag: bool = True, initial_yaw_rad: Sequence[float] | None = None,
                  compiled: bool | None = None) -> None:
-        """``compiled``: step the plant with the numba kernel (vehicle.fleet_kernel);
+        """``compiled``: step the plant with the numba kernel (vehicle.plant_kernel);
         None uses it when numba is installed. The numbers are the same either way."""
         if n < 1:
             raise ValueError(f"a fleet needs at least one vehicle, got n={n}")
@@ -89,7 +89,7 @@ class Fleet(SteppedTime):
         if any(p.body_drag for p in solo_params):   # one formula for all: zero drag where none
             solo_params = [p._replace(body_drag=True) for p in solo_params]
         self.plant_params = stack(solo_params)
-        self._kernel = make_kernel() if compiled is None or compiled else None
+        self._kernel = fleet_kernel() if compiled is None or compiled else None
         if compiled and self._kernel is None:
             raise ValueError("compiled=True needs numba: pip install -e '.[fast]'")
         if self._kernel is not None:

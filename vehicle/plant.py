@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import enum
 
+import numpy as np
+
 from vehicle.airframe import Airframe
 from vehicle.control import Estimate, esc_voltage
 from vehicle.dynamics import (
@@ -27,6 +29,7 @@ from vehicle.dynamics import (
     rotor_wrench,
 )
 from vehicle.motor import steady_speed_radps
+from vehicle.plant_kernel import param_matrix, solo_kernel
 
 
 class PlantModel(enum.Enum):
@@ -41,7 +44,9 @@ class FullPlant:
     explicit, nothing reaches the plant by writing its attributes."""
 
     def __init__(self, af: Airframe, state: PlantState, *, dt_s: float, ideal_actuators: bool = False,
-                 body_drag: bool = True, ground: bool = True) -> None:
+                 body_drag: bool = True, ground: bool = True, compiled: bool | None = None) -> None:
+        """``compiled``: integrate with the numba kernel; None uses it when numba is
+        installed. The numbers are the same either way."""
         self.af = af
         self.params = PlantParams.from_airframe(af, body_drag=body_drag)
         self.state: list[float] = list(state)
@@ -50,6 +55,16 @@ class FullPlant:
         self.ground = ground
         self.inputs = PlantInputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)   # the last applied, for outputs
         self._motor = af.motor_coefficients
+        # numba, where installed, runs the same RK4 of the same equations (vehicle.plant_kernel)
+        self._kernel = solo_kernel() if compiled is None or compiled else None
+        if compiled and self._kernel is None:
+            raise ValueError("compiled=True needs numba: pip install -e '.[fast]'")
+        if self._kernel is not None:
+            self._param_row = param_matrix(self.params)
+            self._s_in = np.empty(PlantIndex.SIZE)
+            self._s_out = np.empty(PlantIndex.SIZE)
+            self._u_for: PlantInputs | None = None
+            self._u = np.empty(len(PlantInputs._fields))
 
     @classmethod
     def from_euler(cls, af: Airframe, *, position_ned=(0.0, 0.0, 0.0), velocity_ned=(0.0, 0.0, 0.0),
@@ -69,7 +84,15 @@ class FullPlant:
         if self.ideal_actuators:
             s = list(s)
             s[PlantIndex.MOTOR_SPEEDS] = (steady_speed_radps(v, *self._motor) for v in inputs[:4])
-        s = rk4_step(plant_derivative, s, inputs, self.params, self.dt_s)
+        if self._kernel is not None:
+            if inputs is not self._u_for:
+                self._u[:] = inputs
+                self._u_for = inputs
+            self._s_in[:] = s
+            self._kernel(self._s_in, self._u, self._param_row, self.params.body_drag, self.dt_s, self._s_out)
+            s = self._s_out.tolist()
+        else:
+            s = rk4_step(plant_derivative, s, inputs, self.params, self.dt_s)
         s = normalize_quaternion(s)
         if self.ground:
             s = ground_contact(s)

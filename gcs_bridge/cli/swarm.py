@@ -171,9 +171,9 @@ def swarm_command(args: argparse.Namespace) -> int:
         signal.signal(sig, on_signal)
     if local_ray:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
-    from vehicle.fleet_kernel import make_kernel
+    from vehicle.plant_kernel import fleet_kernel
 
-    if make_kernel() is None:
+    if fleet_kernel() is None:
         print("mavquad swarm: numba is not installed, so the plant steps over numpy arrays; "
               "pip install -e '.[fast]' for about 10x less CPU per vehicle", flush=True)
     print(f"mavquad swarm: {args.count} vehicles (instances {instances[0]}..{instances[-1]}) on {len(specs)} "
