@@ -412,13 +412,6 @@ def test_mission_list_is_empty_for_each_type(node, mission_type):
     assert (m.target_system, m.target_component) == (255, 190) and out.to == GCS
 
 
-def test_mission_clear_and_upload(node):
-    (out,) = node.handle(wire(mavlink2.MAVLink_mission_clear_all_message(SYSID, 1, 255)), 1.0, GCS)
-    assert out.message.get_type() == "MISSION_ACK" and out.message.type == mavlink2.MAV_MISSION_ACCEPTED
-    (out,) = node.handle(wire(mavlink2.MAVLink_mission_count_message(SYSID, 1, 3, 0)), 1.0, GCS)
-    assert out.message.type == mavlink2.MAV_MISSION_UNSUPPORTED
-
-
 def test_ftp_open_gets_a_nak_file_not_found(node):
     payload = bytearray(251)
     payload[0:2] = (7).to_bytes(2, "little")        # seq

@@ -51,6 +51,7 @@ from vehicle.interface import Battery, Command, CommandResult, Event, Severity, 
 from vehicle.mathns import ARRAY, stack
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
+from vehicle.plan import PlanStore
 from vehicle.sim import SteppedTime, Wind, build_snapshot, check_motor_index, initial_state, step_sizes
 
 _GUIDANCE_FIELDS = tuple(f.name for f in dataclasses.fields(Guidance))
@@ -266,6 +267,7 @@ class FleetVehicle:
         self.index = index
         self.airframe = airframe
         self.params = params
+        self.plans = PlanStore()      # mission, geofence, rally: this vehicle's own
         self.modes = FlightModes(params, on_dirty=lambda: fleet._mark_dirty(index))
         self._plant_params = plant_params
         self._events = ModeEvents(self.modes)

@@ -20,6 +20,7 @@ from vehicle.events import EVENT_LOG_LEN, ModeEvents  # noqa: F401  (EVENT_LOG_L
 from vehicle.interface import Battery, Command, CommandResult, Counters, Event, FlightMode, Severity, Snapshot
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
+from vehicle.plan import PlanStore
 from vehicle.plant import FullPlant, esc_inputs
 
 
@@ -81,6 +82,7 @@ class Vehicle(SteppedTime):
         self.dt_s, self.control_dt_s, self._ratio = step_sizes(physics_rate_hz, control_rate_hz)
         self.airframe = airframe
         self.params = params or ParameterStore()
+        self.plans = PlanStore()      # mission, geofence, rally: this vehicle's own
         self._steps = 0
         self._control_steps = 0
         self.seed = seed

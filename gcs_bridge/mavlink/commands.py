@@ -55,12 +55,13 @@ CAPABILITIES = (
     mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT            # every parameter is a REAL32
-    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT            # the (empty) mission protocol, int variant
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT            # the mission protocol, int variant
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE          # fence and rally plans (QGC hides them otherwise)
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
 )
-# Not claimed: FTP (requests get a NAK), SET_ATTITUDE_TARGET, MISSION_FENCE/RALLY
-# (lists answered empty, uploads refused), TERRAIN, FLIGHT_TERMINATION.
+# Not claimed: FTP (requests get a NAK), SET_ATTITUDE_TARGET, TERRAIN, FLIGHT_TERMINATION.
 
 # PX4 version encoding: major << 24 | minor << 16 | patch << 8 | type (0xFF release).
 # We report the PX4 behaviour we emulate, so clients pick their PX4 code paths;
@@ -136,6 +137,14 @@ class CommandService:
             mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_message_interval,
             mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_message_interval,
         }
+
+    def register(self, command: int, handler: Callable[[CommandArgs, float, Hashable, LinkStreams],
+                                                       tuple[list[Outgoing], CommandResult]]) -> None:
+        """Let another service answer one MAV_CMD (e.g. the mission service's
+        DO_SET_MISSION_CURRENT); the ACK is still sent here, exactly once."""
+        if command in self._handlers:
+            raise ValueError(f"command {command} already has a handler")
+        self._handlers[command] = handler
 
     # ---- entry points ------------------------------------------------------
 

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.ftp import FtpService
-from gcs_bridge.mavlink.mission import MissionService
+from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.params import ParamService
@@ -75,7 +75,7 @@ class LinkState:
 _COMMAND_TYPES = {"COMMAND_LONG", "COMMAND_INT", "SET_MODE"}
 _PARAM_TYPES = {"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"}
 _OFFBOARD_TYPES = {"SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"}
-_MISSION_TYPES = {"MISSION_REQUEST_LIST", "MISSION_CLEAR_ALL", "MISSION_COUNT", "MISSION_REQUEST", "MISSION_REQUEST_INT"}
+_MISSION_TYPES = _MISSION_MESSAGES
 
 
 class MavlinkNode:
@@ -101,7 +101,9 @@ class MavlinkNode:
         self.commands = CommandService(vehicle, ctx, self.texts)
         self.params = ParamService(vehicle, ctx, self.texts, burst=param_burst, period_s=param_period_s)
         self.offboard = OffboardService(vehicle, ctx, self.texts)
-        self.mission = MissionService(ctx)
+        self.mission = MissionService(ctx, self.texts, getattr(vehicle, "plans", None))   # the vehicle's own plans
+        self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
+                               lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
         self.ftp = FtpService(ctx)
         self.counters = NodeCounters()
 
@@ -158,7 +160,7 @@ class MavlinkNode:
 
     def deadline(self) -> float | None:
         times = [link.streams.deadline() for link in self.links.values()]
-        times += [self.params.deadline(), self.offboard.deadline()]
+        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline()]
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
@@ -174,6 +176,7 @@ class MavlinkNode:
                 out.extend(Outgoing(encode(name, snapshot, comm), OnLink(link.name)) for name in due)
         out.extend(self.params.on_timer(now_s))
         out.extend(self.offboard.on_timer(now_s))
+        out.extend(self.mission.on_timer(now_s))
         self.counters.sent += len(out)
         return out
 
