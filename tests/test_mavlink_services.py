@@ -179,9 +179,10 @@ def test_request_autopilot_version_message_then_ack(node):
     assert kinds(out) == ["AUTOPILOT_VERSION", "COMMAND_ACK"]
     assert all(o.to == API for o in out)
     av = out[0].message
-    for cap in ("MAVLINK2", "COMMAND_INT", "PARAM_FLOAT", "SET_POSITION_TARGET_LOCAL_NED", "MISSION_INT"):
+    for cap in ("MAVLINK2", "COMMAND_INT", "PARAM_FLOAT", "SET_POSITION_TARGET_LOCAL_NED", "MISSION_INT",
+                "SET_ATTITUDE_TARGET"):
         assert av.capabilities & getattr(mavlink2, f"MAV_PROTOCOL_CAPABILITY_{cap}")
-    for cap in ("FTP", "SET_ATTITUDE_TARGET", "FLIGHT_TERMINATION"):
+    for cap in ("FTP", "FLIGHT_TERMINATION"):
         assert not av.capabilities & getattr(mavlink2, f"MAV_PROTOCOL_CAPABILITY_{cap}")
     assert av.uid != 0
     out = node.handle(command_long(520, 1), 1.0, API)                    # legacy request

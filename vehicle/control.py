@@ -264,7 +264,11 @@ class Reference:
     with the velocity as feed-forward, or a velocity alone; norm-limited to
     speed_max. Vertical: the paper's altitude reference z_ref (down) and its
     rate vz_ref. Yaw: angle and rate. Or explicit attitude (roll_ref and
-    pitch_ref numbers, not NaN), bypassing Eqs. 25-28. Every field is a float
+    pitch_ref numbers, not NaN), bypassing Eqs. 25-28. ``thrust_fraction`` (not
+    NaN, 0..1 of the maximum) replaces the altitude law's u1 (an offboard
+    attitude setpoint's thrust), and a
+    body rate reference p/q/r_ref (not NaN) replaces that axis' angle control by
+    rate tracking through the same exact linearization. Every field is a float
     (or, for a swarm, an array of floats): no None, so one law serves both.
     """
 
@@ -279,6 +283,10 @@ class Reference:
     speed_max: float = 12.0
     roll_ref: float = math.nan
     pitch_ref: float = math.nan
+    thrust_fraction: float = math.nan
+    p_ref: float = math.nan
+    q_ref: float = math.nan
+    r_ref: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)
@@ -346,9 +354,10 @@ def control_step(est: Estimate, ref: Reference, g: Gains, k: ControlConstants,
     # outer loop: position -> velocity
     vn, ve = position_to_velocity(ref.pos_n, ref.pos_e, est.x, est.y, g.pos_p,
                                   ref.vel_n, ref.vel_e, ref.speed_max, ns)
-    # altitude (Eqs. 23-24)
+    # altitude (Eqs. 23-24), unless the reference gives the thrust
     u1 = altitude_thrust(est.z, est.vz, ref.z_ref, ref.vz_ref, est.roll, est.pitch,
                          g.alt_kp, g.alt_kd, m, grav, k.thrust_max_n, ns)
+    u1 = ns.where(ns.isnan(ref.thrust_fraction), u1, ref.thrust_fraction * k.thrust_max_n)
     # desired attitude (Eqs. 25-28), unless the reference gives it
     roll_v, pitch_v = attitude_from_velocity_error(est.vx, est.vy, vn, ve, est.yaw, u1,
                                                    g.vel_k1, g.vel_k2, m, grav, g.tilt_max, ns)
@@ -366,6 +375,13 @@ def control_step(est: Estimate, ref: Reference, g: Gains, k: ControlConstants,
     w3 = euler_accel_command(yaw_err, dyaw, 0.0, ref.yaw_rate_ref, 0.0, g.yaw_kp, g.yaw_kd)
     u2, u3, u4 = linearizing_torques(k.law, est.roll, est.pitch, est.p, est.q, est.r,
                                      droll, dpitch, dyaw, w1, w2, w3, euler_kinematics, ns)
+    # body rates: the same law at the rate level, omega_dot = kd (omega_ref - omega) per axis
+    u2r, u3r, u4r = linearizing_torques(k.law, est.roll, est.pitch, est.p, est.q, est.r, droll, dpitch, dyaw,
+                                        g.rp_kd * (ref.p_ref - est.p), g.rp_kd * (ref.q_ref - est.q),
+                                        g.yaw_kd * (ref.r_ref - est.r), False, ns)
+    u2 = ns.where(ns.isnan(ref.p_ref), u2, u2r)
+    u3 = ns.where(ns.isnan(ref.q_ref), u3, u3r)
+    u4 = ns.where(ns.isnan(ref.r_ref), u4, u4r)
     mixed = mix(u1, u2, u3, u4, k.k_thrust, k.k_drag, k.speed_sq_idle, k.speed_sq_max, ns)
     speeds = tuple(ns.sqrt(s) for s in mixed.rotor_speed_sq)
     return ControlOutput(u1, u2, u3, u4, roll_d, pitch_d, speeds,  # type: ignore[arg-type]

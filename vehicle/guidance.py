@@ -65,6 +65,13 @@ class Guidance:
     yaw_law: int = YawLaw.HOLD
     yaw_target_rad: float = 0.0
     yaw_rate_radps: float = 0.0
+    # an offboard attitude setpoint, passed to the controller as it is (NaN: none)
+    roll_rad: float = math.nan
+    pitch_rad: float = math.nan
+    thrust_fraction: float = math.nan
+    p_radps: float = math.nan
+    q_radps: float = math.nan
+    r_radps: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,7 +115,9 @@ def shape_reference(g: Guidance, z_ref, yaw_ref, z_d_m, yaw_rad, dt_s: float, ns
     yaw_new = ns.where(slew, yaw_slew, ns.where(turn, yaw_turn, yaw_ref))
     yaw_rate_ref = ns.where(slew, slew_step / dt_s, ns.where(turn, g.yaw_rate_radps, 0.0))
     ref = Reference(z_ref=z_new, vz_ref=vz_ref, vel_n=g.vel_n_mps, vel_e=g.vel_e_mps, pos_n=g.pos_n_m,
-                    pos_e=g.pos_e_m, yaw_ref=yaw_new, yaw_rate_ref=yaw_rate_ref, speed_max=g.speed_max_mps)
+                    pos_e=g.pos_e_m, yaw_ref=yaw_new, yaw_rate_ref=yaw_rate_ref, speed_max=g.speed_max_mps,
+                    roll_ref=g.roll_rad, pitch_ref=g.pitch_rad, thrust_fraction=g.thrust_fraction,
+                    p_ref=g.p_radps, q_ref=g.q_radps, r_ref=g.r_radps)
     return ref, z_new, yaw_new
 
 

@@ -139,6 +139,25 @@ class Setpoint:
     yaw_rate_radps: float | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class AttitudeSetpoint:
+    """An external attitude or body-rate setpoint with collective thrust (OFFBOARD),
+    as PX4 reads SET_ATTITUDE_TARGET.
+
+    ``q_wxyz``: the attitude, body FRD -> local NED (None: body rates instead).
+    ``body_rates_frd_radps``: per axis, used only without an attitude (None: that
+    axis holds its angle). ``thrust``: collective thrust along -z_body as a
+    fraction 0..1 of the airframe's maximum (None: the altitude law holds the
+    altitude). The attitude goes straight to the paper's attitude law (Eq. 33),
+    the thrust to u1; body rates are tracked by the same exact linearization at
+    the rate level.
+    """
+
+    q_wxyz: tuple[float, float, float, float] | None = None
+    body_rates_frd_radps: Axis3 = NONE3
+    thrust: float | None = None
+
+
 # ---- commands: what a bridge turns MAVLink or zenoh messages into -------------
 
 
@@ -176,7 +195,7 @@ class SetMode:
 
 @dataclass(frozen=True, slots=True)
 class SetpointCommand:
-    setpoint: Setpoint
+    setpoint: Setpoint | AttitudeSetpoint
 
 
 Command = Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand
@@ -226,7 +245,7 @@ class Snapshot:
     mode: FlightMode
     landed_state: LandedState
     battery: Battery
-    setpoint: Setpoint | None                      # the active OFFBOARD setpoint, if any
+    setpoint: Setpoint | AttitudeSetpoint | None   # the active OFFBOARD setpoint, if any
     counters: Counters = field(default_factory=Counters)
 
     @property

@@ -38,13 +38,22 @@ from vehicle.interface import (
     Result,
     ReturnToLaunch,
     SetMode,
+    AttitudeSetpoint,
     Setpoint,
     SetpointCommand,
     Severity,
     Takeoff,
 )
 from vehicle.params import ParameterStore, ParamValues
-from vehicle.setpoints import NedSetpoint, check_limits, check_values, to_ned
+from vehicle.setpoints import (
+    NedAttitude,
+    NedSetpoint,
+    attitude_to_ned,
+    check_attitude,
+    check_limits,
+    check_values,
+    to_ned,
+)
 
 # A vehicle on the ground (guidance.on_ground) this long has landed; one this high has taken off.
 _LANDED_TIME_S = 0.3
@@ -169,10 +178,14 @@ class FlightModes:
             return CommandResult(Result.ACCEPTED)
         return CommandResult(Result.UNSUPPORTED, f"unsupported command {type(command).__name__}")
 
-    def _accept_setpoint(self, sp: Setpoint, now: float, est: Estimate) -> CommandResult:
-        reason = check_values(sp)
-        ned = None if reason else to_ned(sp, est)
-        reason = reason or check_limits(sp, ned, self.params.values())
+    def _accept_setpoint(self, sp: Setpoint | AttitudeSetpoint, now: float, est: Estimate) -> CommandResult:
+        if isinstance(sp, AttitudeSetpoint):
+            reason = check_attitude(sp, self.params.values())
+            ned = None if reason else attitude_to_ned(sp)
+        else:
+            reason = check_values(sp)
+            ned = None if reason else to_ned(sp, est)
+            reason = reason or check_limits(sp, ned, self.params.values())
         if reason:
             self.setpoints_rejected += 1
             return CommandResult(Result.DENIED, reason)
@@ -191,7 +204,7 @@ class FlightModes:
         self.events.append(Event(now, severity, text))
 
     @property
-    def active_setpoint(self) -> Setpoint | None:
+    def active_setpoint(self) -> Setpoint | AttitudeSetpoint | None:
         """The last accepted external setpoint, as it was sent."""
         return None if self._setpoint is None else self._setpoint.original
 
@@ -238,7 +251,7 @@ class FlightModes:
         """What an axis holds when a later setpoint leaves it out: where the vehicle is
         on a velocity-commanded axis, the reference on a velocity-commanded altitude."""
         sp, g = self._setpoint, self.guidance
-        if sp is None or self.mode is not FlightMode.OFFBOARD or not g.flying:
+        if not isinstance(sp, NedSetpoint) or self.mode is not FlightMode.OFFBOARD or not g.flying:
             return
         pn, pe, _ = sp.position_m
         vn, ve, _ = sp.velocity_mps
@@ -396,6 +409,8 @@ class FlightModes:
     def _offboard(self, est: Estimate, pv: ParamValues) -> Guidance:
         sp = self._setpoint
         assert sp is not None                        # OFFBOARD is entered only with a stream
+        if isinstance(sp, NedAttitude):
+            return self._offboard_attitude(sp, est, pv)
         pn, pe, pz = sp.position_m
         vn, ve, vz = sp.velocity_mps
         # on the ground, OFFBOARD idles until the setpoint asks to climb
@@ -432,3 +447,21 @@ class FlightModes:
                         pos_n_m=math.nan if pn is None else pn, pos_e_m=math.nan if pe is None else pe,
                         vel_n_mps=vn or 0.0, vel_e_mps=ve or 0.0, speed_max_mps=pv["MPC_XY_VEL_MAX"],
                         **vertical, **yaw)
+
+    def _offboard_attitude(self, sp: NedAttitude, est: Estimate, pv: ParamValues) -> Guidance:
+        """PX4's offboard attitude / body-rate control: the attitude straight to the
+        attitude law, the thrust straight to u1; without a thrust the altitude law
+        holds where the vehicle was. Position is not held (a tilt moves it)."""
+        thrust = math.nan if sp.thrust_fraction is None else sp.thrust_fraction
+        if self.landed and not thrust > 0.0:
+            self._set_z_ref(est.z)
+            self._capture_hold(est)
+            return Guidance(flying=False)
+        if sp.roll_rad is not None:
+            self._set_yaw_ref(sp.yaw_rad)                    # the yaw law tracks the setpoint's yaw
+            rates = dict(roll_rad=sp.roll_rad, pitch_rad=sp.pitch_rad)
+        else:
+            p, q, r = (0.0 if v is None else v for v in sp.body_rates_radps)   # an axis left out: no rotation
+            rates = dict(p_radps=p, q_radps=q, r_radps=r)
+        return Guidance(True, ZLaw.RAMP, self._hold_z, pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"], pv["MQ_Z_P"],
+                        thrust_fraction=thrust, yaw_law=YawLaw.HOLD, **rates)

@@ -52,6 +52,8 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("MPC_Z_VEL_MAX_DN", 1.5, 0.1, 4.0, "m/s", "maximum descent rate; faster setpoints are rejected"),
     ParamDef("MPC_XY_CRUISE", 5.0, 0.1, 20.0, "m/s", "horizontal speed of RTL and position moves"),
     ParamDef("MC_YAWRATE_MAX", 200.0, 5.0, 1800.0, "deg/s", "maximum yaw rate; faster setpoints are rejected"),
+    ParamDef("MC_ROLLRATE_MAX", 220.0, 5.0, 1800.0, "deg/s", "maximum roll rate of a body-rate setpoint"),
+    ParamDef("MC_PITCHRATE_MAX", 220.0, 5.0, 1800.0, "deg/s", "maximum pitch rate of a body-rate setpoint"),
     ParamDef("MPC_YAWRAUTO_MAX", 45.0, 5.0, 360.0, "deg/s", "yaw rate used to turn to a yaw setpoint"),
     ParamDef("MQ_POS_MAX", 1000.0, 1.0, 100000.0, "m", "largest horizontal distance from home a setpoint may ask"),
     ParamDef("MQ_ALT_MAX", 500.0, 1.0, 10000.0, "m", "highest altitude above home a setpoint may ask"),

@@ -109,7 +109,7 @@ def _load() -> ModuleType | None:
         return _module
     _tried = True
     try:
-        import numba  # noqa: F401
+        import numba  # noqa: F401  (only whether it is there)
     except ImportError:
         return None
     source = generate()

@@ -12,7 +12,8 @@ import math
 from dataclasses import dataclass
 
 from vehicle.control import Estimate, wrap_pi
-from vehicle.interface import Setpoint, SetpointFrame
+from vehicle.dynamics import euler_from_quaternion
+from vehicle.interface import AttitudeSetpoint, Setpoint, SetpointFrame
 from vehicle.params import ParamValues
 
 
@@ -86,3 +87,60 @@ def to_ned(sp: Setpoint, est: Estimate) -> NedSetpoint:
     vn, ve = rot(sp.velocity_mps[0], sp.velocity_mps[1])
     yaw = None if sp.yaw_rad is None else wrap_pi(est.yaw + sp.yaw_rad)
     return NedSetpoint((pn, pe, pz), (vn, ve, sp.velocity_mps[2]), yaw, sp.yaw_rate_radps, sp)
+
+
+# An attitude this far from level leaves the Euler-angle attitude law's domain
+# (Eq. 33 is singular at pitch +-90 deg).
+ATTITUDE_TILT_MAX_RAD = math.radians(80.0)
+
+
+@dataclass(frozen=True, slots=True)
+class NedAttitude:
+    """A validated attitude setpoint: Euler angles of its quaternion (or body rates),
+    and its thrust in newtons."""
+
+    roll_rad: float | None
+    pitch_rad: float | None
+    yaw_rad: float | None
+    body_rates_radps: tuple[float | None, float | None, float | None]
+    thrust_fraction: float | None
+    original: AttitudeSetpoint
+
+
+def check_attitude(sp: AttitudeSetpoint, pv: ParamValues) -> str:
+    """Why an attitude setpoint is unusable (nothing commanded, not finite, out of range), or ''."""
+    named = [("thrust", sp.thrust)] + [(f"q[{i}]", v) for i, v in enumerate(sp.q_wxyz or ())] + \
+        [(n, v) for n, v in zip(("roll_rate", "pitch_rate", "yaw_rate"), sp.body_rates_frd_radps)]
+    used = [(n, v) for n, v in named if v is not None]
+    if sp.q_wxyz is None and all(r is None for r in sp.body_rates_frd_radps):
+        return "attitude setpoint rejected: it commands neither an attitude nor a body rate"
+    for n, v in used:
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            return f"attitude setpoint rejected: {n} is not a finite number ({v!r})"
+    if sp.thrust is not None and not 0.0 <= sp.thrust <= 1.0:
+        return f"attitude setpoint rejected: thrust {sp.thrust:g} is outside 0..1"
+    if sp.q_wxyz is not None:
+        norm = math.sqrt(sum(v * v for v in sp.q_wxyz))
+        if not 0.9 <= norm <= 1.1:
+            return f"attitude setpoint rejected: the quaternion's norm is {norm:.3f}, not 1"
+        w, x, y, z = (v / norm for v in sp.q_wxyz)
+        tilt = math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
+        if tilt > ATTITUDE_TILT_MAX_RAD:
+            return (f"attitude setpoint rejected: tilt {math.degrees(tilt):.0f} deg"
+                    f" > {math.degrees(ATTITUDE_TILT_MAX_RAD):.0f} deg")
+        return ""
+    limits = (("roll", "MC_ROLLRATE_MAX"), ("pitch", "MC_PITCHRATE_MAX"), ("yaw", "MC_YAWRATE_MAX"))
+    for rate, (axis, name) in zip(sp.body_rates_frd_radps, limits):
+        if rate is not None and abs(rate) > math.radians(pv[name]):
+            return f"attitude setpoint rejected: {axis} rate {math.degrees(abs(rate)):.0f} deg/s > {name} {pv[name]:g}"
+    return ""
+
+
+def attitude_to_ned(sp: AttitudeSetpoint) -> NedAttitude:
+    """Euler angles of the attitude (PX4 uses the attitude and ignores the rates when
+    both are given), or the body rates alone."""
+    if sp.q_wxyz is not None:
+        norm = math.sqrt(sum(v * v for v in sp.q_wxyz))
+        roll, pitch, yaw = euler_from_quaternion(*(v / norm for v in sp.q_wxyz))
+        return NedAttitude(roll, pitch, yaw, (None, None, None), sp.thrust, sp)
+    return NedAttitude(None, None, None, sp.body_rates_frd_radps, sp.thrust, sp)

@@ -60,8 +60,9 @@ CAPABILITIES = (
     | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
 )
-# Not claimed: FTP (requests get a NAK), SET_ATTITUDE_TARGET, TERRAIN, FLIGHT_TERMINATION.
+# Not claimed: FTP (requests get a NAK), TERRAIN, FLIGHT_TERMINATION.
 
 # PX4 version encoding: major << 24 | minor << 16 | patch << 8 | type (0xFF release).
 # We report the PX4 behaviour we emulate, so clients pick their PX4 code paths;

@@ -1,4 +1,5 @@
-"""Offboard setpoints: SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT -> Setpoint. Sans-I/O.
+"""Offboard setpoints: SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT -> Setpoint,
+SET_ATTITUDE_TARGET -> AttitudeSetpoint. Sans-I/O.
 
 What is read from a setpoint message:
 
@@ -20,6 +21,13 @@ What is read from a setpoint message:
   latitude/longitude are projected to local NED around home (PX4's map projection).
   Terrain frames are rejected (no terrain model).
 
+SET_ATTITUDE_TARGET, as PX4's mavlink receiver reads it: with the attitude used
+(ATTITUDE_IGNORE clear), the quaternion and the thrust (0..1, unless
+THROTTLE_IGNORE) and no body rates; otherwise the body rates whose IGNORE bits
+are clear, and the thrust. THRUST_BODY_SET (a thrust vector) is not flown: the
+collective thrust is. A mask that uses neither an attitude nor a rate is
+rejected. Both kinds count as the offboard stream.
+
 Rejected here (counted; a rate-limited STATUSTEXT says why; nothing is
 submitted, so the vehicle keeps its last good setpoint): an all-ignored mask,
 unsupported frames. Messages for another system are ignored and counted.
@@ -38,7 +46,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.outbox import Outgoing, RateLimitedNotice, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.telemetry import TelemetryContext, ned_from_lat_lon
-from vehicle.interface import Result, Setpoint, SetpointCommand, SetpointFrame, Severity
+from vehicle.interface import AttitudeSetpoint, Result, Setpoint, SetpointCommand, SetpointFrame, Severity
 
 IGNORE_X = mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE
 IGNORE_Y = mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
@@ -147,6 +155,25 @@ def setpoint_from_global_int(msg, ctx: TelemetryContext) -> Setpoint:
     return Setpoint(SetpointFrame.LOCAL_NED, (north, east, down), velocity, yaw, yaw_rate)
 
 
+ATTITUDE_IGNORE = mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+THROTTLE_IGNORE = mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+RATE_IGNORE_BITS = (mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,
+                    mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
+                    mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+
+
+def setpoint_from_attitude_target(msg) -> AttitudeSetpoint:
+    """SET_ATTITUDE_TARGET -> AttitudeSetpoint; raises SetpointRejected."""
+    mask = msg.type_mask
+    thrust = float(msg.thrust) if _used(mask, THROTTLE_IGNORE) else None
+    if _used(mask, ATTITUDE_IGNORE):
+        return AttitudeSetpoint(q_wxyz=tuple(float(v) for v in msg.q), thrust=thrust)
+    rates = _pick(mask, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), RATE_IGNORE_BITS)
+    if all(r is None for r in rates):
+        raise SetpointRejected(f"type_mask {mask:#04x} uses neither the attitude nor a body rate")
+    return AttitudeSetpoint(body_rates_frd_radps=rates, thrust=thrust)
+
+
 class OffboardService:
     def __init__(self, vehicle: VehicleAPI, ctx: TelemetryContext, texts: StatusTextEncoder, *, notice_interval_s: float = 1.0) -> None:
         self._vehicle = vehicle
@@ -156,7 +183,7 @@ class OffboardService:
 
     def handle(self, msg: mavlink2.MAVLink_message, now_s: float, sender: Hashable) -> list[Outgoing]:
         kind = msg.get_type()
-        if kind not in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
+        if kind not in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"):
             return []
         # PX4 accepts setpoints for component 0 or any of its own; only the system id routes.
         if msg.target_system not in (0, self._ctx.sysid):
@@ -168,6 +195,8 @@ class OffboardService:
                 if msg.coordinate_frame == mavlink2.MAV_FRAME_LOCAL_OFFSET_NED:
                     current = self._vehicle.snapshot().position_ned_m
                 setpoint = setpoint_from_local_ned(msg, current)
+            elif kind == "SET_ATTITUDE_TARGET":
+                setpoint = setpoint_from_attitude_target(msg)
             else:
                 setpoint = setpoint_from_global_int(msg, self._ctx)
         except SetpointRejected as exc:

@@ -26,7 +26,7 @@ from typing import Any
 import orjson
 
 from gcs_bridge.zenoh.keys import VehicleIdentity
-from vehicle.interface import Event, Setpoint, Snapshot
+from vehicle.interface import AttitudeSetpoint, Event, Setpoint, Snapshot
 
 Payload = dict[str, Any]
 
@@ -211,9 +211,15 @@ def status_payload(snap: Snapshot, identity: VehicleIdentity, counters: Mapping[
     }
 
 
-def setpoint_payload(sp: Setpoint | None) -> Payload | None:
+def setpoint_payload(sp: Setpoint | AttitudeSetpoint | None) -> Payload | None:
     if sp is None:
         return None
+    if isinstance(sp, AttitudeSetpoint):
+        return {
+            "q_wxyz": None if sp.q_wxyz is None else list(sp.q_wxyz),
+            "body_rates_frd_radps": list(sp.body_rates_frd_radps),
+            "thrust": sp.thrust,
+        }
     return {
         "frame": sp.frame.value,
         "position_m": list(sp.position_m),
