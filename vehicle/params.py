@@ -6,6 +6,12 @@ paper's own gains and poles carry the prefix MQ_. Units are PX4's where PX4 has
 the parameter (degrees for angles, as in PX4), SI otherwise. Values are
 checked against their range when set; the controller reads them through
 :meth:`ParameterStore.values`, a frozen copy rebuilt only when something changes.
+
+Persistence (as PX4's param module owns its storage): a store may be given a
+:class:`ParamStorage` (a params file, see :mod:`vehicle.params_file`), and then
+answers MAV_CMD_PREFLIGHT_STORAGE's read, write and reset. Values given for one
+run only (``--param``) are *run overrides*: live, but the storage keeps what
+it held for those names until a later accepted set replaces them.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 
 class ParameterError(ValueError):
@@ -91,15 +98,36 @@ class ParamValues:
         return math.radians(self.raw["MPC_YAWRAUTO_MAX"])
 
 
+class ParamStorage(Protocol):
+    """Where a store's values survive a restart (a params file)."""
+
+    def read(self) -> dict[str, float]:
+        """The stored values by name (a subset of the store's names). Raises on a bad file."""
+        ...
+
+    def request_save(self, *, now: bool = False) -> None:
+        """Save the store's :meth:`ParameterStore.persisted` values soon (``now``: without
+        waiting for more changes to coalesce). Never blocks the caller on I/O."""
+        ...
+
+
 class ParameterStore:
     """Named, range-checked tunables in a fixed order (MAVLink param_index)."""
 
-    def __init__(self, overrides: dict[str, float] | None = None) -> None:
+    def __init__(self, overrides: dict[str, float] | None = None, *, stored: dict[str, float] | None = None) -> None:
+        """``stored``: values read from storage; ``overrides``: values for this run only,
+        applied on top and never persisted (see :meth:`persisted`)."""
         self._values = {p.name: p.default for p in PARAMS}
         self._frozen: ParamValues | None = None
         self._listeners: list[Callable[[str], None]] = []
-        for name, value in (overrides or {}).items():
+        self._kept: dict[str, float] = {}     # overridden name -> the value storage keeps for it
+        self.storage: ParamStorage | None = None
+        for name, value in (stored or {}).items():
             self.set(name, value)
+        for name, value in (overrides or {}).items():
+            kept = self.get(name)
+            self.set(name, value)
+            self._kept[name] = kept
 
     @staticmethod
     def definitions() -> tuple[ParamDef, ...]:
@@ -137,6 +165,7 @@ class ParameterStore:
         if not p.minimum <= value <= p.maximum:
             raise ParameterError(f"{name}: {value:g} is outside [{p.minimum:g}, {p.maximum:g}] {p.unit}")
         self._values[name] = value
+        self._kept.pop(name, None)     # an accepted set is kept, even of an overridden name
         self._frozen = None
         for listener in self._listeners:
             listener(name)
@@ -150,3 +179,53 @@ class ParameterStore:
         if self._frozen is None:
             self._frozen = ParamValues(dict(self._values))
         return self._frozen
+
+    def persisted(self) -> dict[str, float]:
+        """What storage should hold: the live values, except that a run override
+        shows the value it hid. Safe to call from another thread (a saver): it
+        reads one value at a time and never iterates a dict that may change."""
+        kept = self._kept
+        values = self._values
+        return {p.name: kept.get(p.name, values[p.name]) for p in PARAMS}
+
+    def overridden(self) -> frozenset[str]:
+        """Names whose live value is a run override."""
+        return frozenset(self._kept)
+
+    # ---- MAV_CMD_PREFLIGHT_STORAGE: read, write, reset ----------------------
+
+    def load_from_storage(self) -> int:
+        """Replace the values with the storage's (run overrides end: this is an explicit
+        request for the stored values); return how many were read. Every value is checked
+        before any is applied, so a bad file changes nothing. Raises ParameterError if
+        there is no storage or a value is refused; the storage's own errors pass through."""
+        if self.storage is None:
+            raise ParameterError("no parameter storage (start with --params-file)")
+        stored = self.storage.read()
+        for name, value in stored.items():
+            p = self.definition(name)
+            value = float(value)
+            if not (math.isfinite(value) and p.minimum <= value <= p.maximum):
+                raise ParameterError(f"{name}: stored value {value!r} is outside [{p.minimum:g}, {p.maximum:g}]")
+        for p in PARAMS:
+            self._set_if_changed(p.name, stored.get(p.name, p.default))
+        self._kept.clear()
+        return len(stored)
+
+    def save_to_storage(self) -> None:
+        """Ask the storage to save now (it does so off the caller's thread)."""
+        if self.storage is None:
+            raise ParameterError("no parameter storage (start with --params-file)")
+        self.storage.request_save(now=True)
+
+    def reset_to_defaults(self) -> None:
+        """Every parameter back to its default, run overrides too; saved if there is storage."""
+        for p in PARAMS:
+            self._set_if_changed(p.name, p.default)
+        self._kept.clear()
+        if self.storage is not None:
+            self.storage.request_save(now=True)
+
+    def _set_if_changed(self, name: str, value: float) -> None:
+        if self._values[name] != value or name in self._kept:
+            self.set(name, value)
