@@ -12,6 +12,7 @@ import dataclasses
 import math
 import signal
 import sys
+from pathlib import Path
 
 
 READY_PREFIX = "mavquad ready:"
@@ -98,7 +99,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log", default=None, metavar="FILE.tlog", help="record every MAVLink frame sent and received")
     p.add_argument("--bind", default="127.0.0.1", metavar="ADDR", help="address to bind the links to (default 127.0.0.1)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
-                   help="set a parameter at start (repeatable)")
+                   help="set a parameter for this run (repeatable); overrides --params-file and is not saved to it")
+    p.add_argument("--params-file", default=None, metavar="FILE.params",
+                   help="keep the parameters in FILE (QGroundControl's .params format): loaded at start, created "
+                        "from the defaults if missing, saved after every accepted PARAM_SET and on "
+                        "MAV_CMD_PREFLIGHT_STORAGE")
     p.add_argument("--airframe", default=None, metavar="FILE", help="airframe TOML file (default: the paper's Table 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed (wind gusts)")
     add_zenoh_arguments(p)
@@ -142,6 +147,8 @@ def run_command(args: argparse.Namespace) -> int:
     from gcs_bridge.zenoh.mirror import make_zenoh_port
     from vehicle.airframe import DEFAULT_AIRFRAME, AirframeError, load_airframe
     from vehicle.params import ParameterError, ParameterStore
+    from vehicle.params_file import ParamsFile, ParamsFileError, open_store
+    from vehicle.params_saver import ParamsSaver
     from vehicle.runtime import Runtime
     from vehicle.sim import Vehicle
 
@@ -160,12 +167,24 @@ def run_command(args: argparse.Namespace) -> int:
         airframe = DEFAULT_AIRFRAME if args.airframe is None else load_airframe(args.airframe)
     except AirframeError as exc:
         return fail(str(exc))
-    try:
-        params = ParameterStore(dict(args.param))
+    params_file = None if args.params_file is None else ParamsFile(Path(args.params_file), sysid)
+    try:   # before anything is bound: a bad file is refused with its line, exit status 2
+        if params_file is None:
+            params = ParameterStore(dict(args.param))
+        else:
+            params, contents = open_store(params_file, dict(args.param))
+            for note in contents.skipped:
+                print(f"mavquad run: --params-file {params_file.path}: skipped {note}", file=sys.stderr)
+    except ParamsFileError as exc:
+        return fail(f"--params-file {exc}")
     except ParameterError as exc:
         return fail(f"--param {exc}")
 
     vehicle = Vehicle(airframe, params, seed=args.seed)
+    saver = None
+    if params_file is not None:
+        saver = ParamsSaver()
+        saver.attach(params, params_file, written=True)
     lat, lon, alt = args.home
     ctx = TelemetryContext(sysid=sysid, instance=args.instance, home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt)
     messages = MessageCache(ctx)   # one encode per message and instant, for the bridge and the mirror
@@ -181,6 +200,8 @@ def run_command(args: argparse.Namespace) -> int:
     except OSError as exc:
         if tlog is not None:
             tlog.close()
+        if saver is not None:
+            saver.close()
         return fail(f"cannot bind the MAVLink ports ({exc.strerror}); is instance {args.instance} already running?")
     # The bridge goes first: the runtime lets only the first port wait on input
     # (the bridge's sockets), and runs timers in this order, so the zenoh mirror
@@ -211,6 +232,8 @@ def run_command(args: argparse.Namespace) -> int:
                 port.close()
             except Exception as exc:  # closing must not hide the summary
                 print(f"mavquad run: closing {type(port).__name__}: {exc}", file=sys.stderr)
+        if saver is not None:
+            saver.close()       # a clean exit writes the last values
     snap = vehicle.snapshot()
     print(
         f"mavquad run: sim {stats.sim_time_s:.2f} s in {stats.wall_time_s:.2f} s wall "
@@ -218,4 +241,6 @@ def run_command(args: argparse.Namespace) -> int:
         f"{bridge.summary()}; commands_rejected={snap.counters.commands_rejected}",
         flush=True,
     )
+    if saver is not None:
+        print(f"mavquad run: {saver.stats.summary()} ({params_file.path})", flush=True)
     return 0

@@ -18,6 +18,11 @@ MAVLink fixes by convention are interpreted here:
   vehicle takes off where it stands).
 * 176 DO_SET_MODE: param1 base mode with CUSTOM_MODE_ENABLED, param2 PX4 main
   mode, param3 sub mode.
+* 245 PREFLIGHT_STORAGE: param1 0 reload the parameters from the params
+  file, 1 save them now, 2 reset them to their defaults (and save), as PX4's
+  commander; TEMPORARILY_REJECTED while armed, as PX4. Read applies the file
+  at once (FAILED with the reason if it cannot be used; nothing changes then);
+  write is ACCEPTED and done off the loop, as PX4 does it on its worker thread.
 * 512 REQUEST_MESSAGE, 520 REQUEST_AUTOPILOT_CAPABILITIES, 511
   SET_MESSAGE_INTERVAL, 510 GET_MESSAGE_INTERVAL: answered from the link's
   stream table and the telemetry encoders.
@@ -49,6 +54,10 @@ from vehicle.interface import (
 )
 
 FORCE_MAGIC = 21196   # MAV_CMD_COMPONENT_ARM_DISARM param2: skip checks
+# MAV_CMD_PREFLIGHT_STORAGE param1 as PX4's commander reads it (common.xml's
+# PARAM_READ_PERSISTENT, PARAM_WRITE_PERSISTENT, PARAM_RESET_CONFIG_DEFAULT;
+# the pymavlink pinned here predates the last name)
+STORAGE_READ, STORAGE_WRITE, STORAGE_RESET = 0, 1, 2
 
 # What AUTOPILOT_VERSION claims, and only what is true of this bridge.
 CAPABILITIES = (
@@ -135,6 +144,7 @@ class CommandService:
             mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._request_autopilot_capabilities,
             mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_message_interval,
             mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_message_interval,
+            mavlink2.MAV_CMD_PREFLIGHT_STORAGE: self._preflight_storage,
         }
 
     # ---- entry points ------------------------------------------------------
@@ -246,6 +256,26 @@ class CommandService:
             out, result = self._submit(SetMode(mode), f"Switch to {mode.name}")
         out.append(Outgoing(self._ack(msg, mavlink2.MAV_CMD_DO_SET_MODE, result.result), sender))
         return out
+
+    def _preflight_storage(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
+        if self._vehicle.snapshot().armed:
+            return [], CommandResult(Result.TEMPORARILY_REJECTED, "parameters are not stored while armed")
+        action = _int_param(args.p(1))
+        store = self._vehicle.params
+        try:
+            if action == STORAGE_READ:
+                count = store.load_from_storage()
+                return self._say(Severity.INFO, f"Settings loaded ({count} parameters)"), CommandResult(Result.ACCEPTED)
+            if action == STORAGE_WRITE:
+                store.save_to_storage()
+                return [], CommandResult(Result.ACCEPTED)
+            if action == STORAGE_RESET:
+                store.reset_to_defaults()
+                return self._say(Severity.WARNING, "Onboard parameters reset"), CommandResult(Result.ACCEPTED)
+        except ValueError as exc:      # ParameterError, or the params file's error (file name and line)
+            verb = "loading" if action == STORAGE_READ else "saving"
+            return self._say(Severity.ERROR, f"Error {verb} settings: {exc}"), CommandResult(Result.FAILED, str(exc))
+        return [], CommandResult(Result.UNSUPPORTED)
 
     # ---- message requests and intervals ------------------------------------
 
