@@ -58,6 +58,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                    help="set a parameter of every vehicle at start (repeatable)")
     p.add_argument("--airframe", default=None, metavar="FILE", help="airframe TOML file for every vehicle")
+    p.add_argument("--params-dir", default=None, metavar="DIR",
+                   help="vehicle i keeps its parameters in DIR/vehicle-<1+i>.params (QGroundControl's format; "
+                        "created from the defaults if missing, saved after every accepted PARAM_SET)")
     p.add_argument("--ray", default=None, metavar="local|ADDRESS",
                    help="place the workers as Ray actors: 'local' starts a Ray on 127.0.0.1, or a cluster address")
     add_zenoh_arguments(p)
@@ -100,6 +103,18 @@ def _zenoh_spec(args: argparse.Namespace, first_instance: int) -> dict | None:
             "prefix": options.prefix}
 
 
+def _check_params_dir(directory: str, instances: list[int]) -> None:
+    """Refuse a malformed vehicle file before any worker binds a port (the workers
+    create the missing ones)."""
+    from gcs_bridge.mavlink.layout import addressing
+    from vehicle.params_file import read_params_file, vehicle_params_path
+
+    for instance in instances:
+        path = vehicle_params_path(directory, addressing(instance).vehicle_id)
+        if path.exists():
+            read_params_file(path)
+
+
 def swarm_command(args: argparse.Namespace) -> int:
     from gcs_bridge.mavlink.layout import MAX_INSTANCES, LayoutError, check_layout
     from gcs_bridge.swarm.placement import DIED, DONE, FAILED, KILLED, PlacementError, place_workers
@@ -126,16 +141,20 @@ def swarm_command(args: argparse.Namespace) -> int:
         ParameterStore(dict(args.param))
         if args.airframe is not None:
             load_airframe(args.airframe)
+        if args.params_dir is not None:
+            _check_params_dir(args.params_dir, instances)
     except ParameterError as exc:
         return _fail(f"--param {exc}")
     except AirframeError as exc:
         return _fail(str(exc))
+    except ValueError as exc:      # a params file: its name and line
+        return _fail(f"--params-dir {exc}")
     batches = plan_workers(instances, workers)
     try:
         specs = [worker_spec(worker=w, instances=batch, speed=args.speed, duration_s=args.duration,
                              rate_cap_hz=args.rate_cap, seed=args.seed, bind=args.bind, gcs_host=args.gcs_host,
                              home=args.home, zenoh=_zenoh_spec(args, batch[0]), airframe=args.airframe,
-                             params=args.param)
+                             params=args.param, params_dir=args.params_dir)
                  for w, batch in enumerate(batches)]
     except ZenohOptionsError as exc:
         return _fail(str(exc))

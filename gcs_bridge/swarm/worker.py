@@ -29,13 +29,15 @@ LOOPBACK = "127.0.0.1"
 def worker_spec(*, worker: int, instances: Sequence[int], speed: float | None, duration_s: float | None,
                 rate_cap_hz: float | None, seed: int, bind: str | None, gcs_host: str,
                 home: tuple[float, float, float], zenoh: dict | None, airframe: str | None,
-                params: Sequence[tuple[str, float]]) -> dict:
+                params: Sequence[tuple[str, float]], params_dir: str | None = None) -> dict:
     """The JSON-able spec of one worker. ``bind`` None: the address Ray placed the
-    worker on (its node's IP), or loopback for a local process."""
+    worker on (its node's IP), or loopback for a local process. ``params_dir``:
+    each vehicle keeps its parameters in ``<dir>/vehicle-<id>.params``."""
     return {
         "worker": worker, "instances": list(instances), "speed": speed, "duration_s": duration_s,
         "rate_cap_hz": rate_cap_hz, "seed": seed, "bind": bind, "gcs_host": gcs_host, "home": list(home),
         "zenoh": zenoh, "airframe": airframe, "params": [list(p) for p in params],
+        "params_dir": params_dir,
     }
 
 
@@ -73,13 +75,36 @@ def _stop_on_signals() -> list[int]:
     return received
 
 
+def _parameter_stores(instances: Sequence[int], params: dict[str, float], params_dir: str | None):
+    """One ParameterStore per vehicle, with the run's ``params`` on top; with a
+    ``params_dir``, each loaded from (or created as) its own file and saved by one
+    saver for the whole worker, which coalesces every vehicle's changes."""
+    from vehicle.params import ParameterStore
+
+    if params_dir is None:
+        return [ParameterStore(params) for _ in instances], None
+    from pathlib import Path
+
+    from gcs_bridge.mavlink.layout import addressing
+    from vehicle.params_file import ParamsFile, open_store, vehicle_params_path
+    from vehicle.params_saver import ParamsSaver
+
+    Path(params_dir).mkdir(parents=True, exist_ok=True)
+    files = [ParamsFile(vehicle_params_path(params_dir, addressing(i).vehicle_id), addressing(i).sysid)
+             for i in instances]
+    stores = [open_store(f, params)[0] for f in files]    # ParamsFileError names the file and line
+    saver = ParamsSaver()
+    for store, f in zip(stores, files):
+        saver.attach(store, f, written=True)
+    return stores, saver
+
+
 def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable[[], bool]) -> dict:
     """Run one worker's vehicles until the spec's duration or a stop request."""
     from gcs_bridge.mavlink.layout import addressing
     from gcs_bridge.mavlink.link import MavlinkBridge, SwarmMember
     from vehicle.airframe import DEFAULT_AIRFRAME, load_airframe
     from vehicle.fleet import Fleet
-    from vehicle.params import ParameterStore
     from vehicle.runtime import Runtime
 
     instances: list[int] = spec["instances"]
@@ -89,8 +114,8 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
     home = tuple(spec["home"])
     airframe = DEFAULT_AIRFRAME if spec["airframe"] is None else load_airframe(spec["airframe"])
     params = dict(spec["params"])
-    fleet = Fleet(len(instances), airframe, [ParameterStore(params) for _ in instances],
-                  seeds=[spec["seed"] + i for i in instances])
+    stores, saver = _parameter_stores(instances, params, spec.get("params_dir"))
+    fleet = Fleet(len(instances), airframe, stores, seeds=[spec["seed"] + i for i in instances])
     members = []
     for k, instance in enumerate(instances):
         member = SwarmMember.for_instance(fleet.vehicle(k), instance, bind_host=host, home=home)
@@ -147,10 +172,13 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
                 port.close()
             except Exception as exc:  # closing must not hide the summary
                 emit({"kind": "log", "text": f"worker {worker}: closing {type(port).__name__}: {exc}"})
+        if saver is not None:
+            saver.close()      # a clean stop writes every vehicle's last values
     counters = bridge.totals()
     return {
         "worker": worker, "vehicles": len(instances), "host": host,
         "sim_s": stats.sim_time_s, "wall_s": stats.wall_time_s, "cpu_s": stats.cpu_time_s,
         "stalls": stats.stalls, "max_lag_s": stats.max_lag_s, "steps": stats.steps,
         "run_wall_s": time.monotonic() - t0, "mavlink": counters, "decisions": fleet.decisions,
+        "params_saves": saver.stats.saves if saver is not None else 0,
     }
