@@ -8,6 +8,8 @@ in messages and wall time; nothing sleeps.
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
 import time
 from pathlib import Path
@@ -244,3 +246,25 @@ def test_a_swarm_refuses_a_malformed_vehicle_file_before_starting(tmp_path):
     assert proc.process.wait(timeout=START_TIMEOUT_S) == 2
     proc.reader.join(START_TIMEOUT_S)
     assert "vehicle-636.params:2: expected 5 tab-separated fields" in "\n".join(proc.lines)
+
+
+def test_a_vehicle_killed_with_sigkill_while_parameters_change_restarts_with_old_or_new_values(vehicles, tmp_path):
+    """The kill lands within the coalescing interval of a burst of sets (or in its
+    save): the restart must read a whole file, with each value from before or after."""
+    path = tmp_path / "vehicle.params"
+    v = vehicles(624, "--params-file", str(path))
+    c = Client(v.api_port, v.sysid)
+    assert c.set("MIS_TAKEOFF_ALT", 3.0) == 3.0
+    c.until(lambda: _stored(path, "MIS_TAKEOFF_ALT") == 3.0, "the first value saved")
+    for k in range(200):                                   # a burst: the saver is busy or pending
+        c.conn.mav.param_set_send(v.sysid, 1, b"MIS_TAKEOFF_ALT", 4.0 + k % 2, mavlink2.MAV_PARAM_TYPE_REAL32)
+    c.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "MIS_TAKEOFF_ALT" and m.param_value == 5.0,
+           "the burst under way")
+    c.close()
+    os.killpg(v.proc.process.pid, signal.SIGKILL)
+    v.proc.process.wait(timeout=START_TIMEOUT_S)
+    assert set(read_params_file(path).values) == set(DEFAULTS)      # whole, never empty or torn
+    v2 = vehicles(624, "--params-file", str(path))
+    c2 = Client(v2.api_port, v2.sysid)
+    assert c2.read("MIS_TAKEOFF_ALT") in (3.0, 4.0, 5.0)
+    c2.close()
