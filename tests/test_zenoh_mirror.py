@@ -463,7 +463,7 @@ def start_swarm(processes: list, *extra: str) -> subprocess.Popen:
 def test_one_session_mirrors_several_vehicles_and_a_command_reaches_one_only(processes):
     host = start_swarm(processes, "--speed", "2")
     spec = {"connect": SWARM_EP, "ids": list(SWARM_IDS), "command_key": "mavquad/255/cmd/mode",
-            "command": json.dumps({"mode": "POSCTL", "id": "only-255"})}
+            "command": json.dumps({"mode": "LAND", "id": "only-255"})}
     code, out, err = finish(spawn(["-c", SWARM_PROBE, json.dumps(spec)]), timeout_s=90)
     assert code == 0, err
     seen = json.loads(out.splitlines()[-1])
@@ -484,10 +484,10 @@ def test_one_session_mirrors_several_vehicles_and_a_command_reaches_one_only(pro
     (ack,) = seen["command"]
     assert ack["accepted"] is True and ack["id"] == "only-255" and (ack["sysid"], ack["network"]) == (1, 1)
     assert [a["id"] for a in seen["acks"]] == ["only-255"]
-    assert last["mode"] == ["HOLD", "POSCTL", "HOLD"]
+    assert last["mode"] == ["HOLD", "LAND", "HOLD"]
     status = {s["vehicle_id"]: s for s in seen["status"]}
     assert set(status) == set(SWARM_IDS)
-    assert {i: s["mode"] for i, s in status.items()} == {254: "HOLD", 255: "POSCTL", 256: "HOLD"}
+    assert {i: s["mode"] for i, s in status.items()} == {254: "HOLD", 255: "LAND", 256: "HOLD"}
     assert status[255]["counters"]["zenoh"]["commands_accepted"] == 1
     assert status[254]["counters"]["zenoh"]["commands"] == 0
     # only attitude has a follower: nothing else of any vehicle was built

@@ -19,7 +19,8 @@ class FlightMode(enum.Enum):
     PX4 packs them into HEARTBEAT.custom_mode as main << 16 | sub << 24.
     """
 
-    POSCTL = (3, 0)      # position control; with no sticks it holds position
+    ALTCTL = (2, 0)      # altitude control: sticks tilt the vehicle, throttle sets the climb rate
+    POSCTL = (3, 0)      # position control: sticks set velocities; centred, it holds position
     OFFBOARD = (6, 0)    # follows external setpoints
     TAKEOFF = (4, 2)     # AUTO.TAKEOFF
     HOLD = (4, 3)        # AUTO.LOITER ("Hold" in QGroundControl)
@@ -162,6 +163,19 @@ class AttitudeSetpoint:
 
 
 @dataclass(frozen=True, slots=True)
+class ManualControl:
+    """Sticks (MANUAL_CONTROL, a joystick or QGC's virtual one), as PX4 reads them.
+
+    ``pitch_stick`` forward +, ``roll_stick`` right +, ``yaw_stick`` clockwise +,
+    each -1..1; ``throttle`` 0..1, 0.5 centred (hold altitude)."""
+
+    pitch_stick: float
+    roll_stick: float
+    throttle: float
+    yaw_stick: float
+
+
+@dataclass(frozen=True, slots=True)
 class Arm:
     force: bool = False
 
@@ -198,7 +212,7 @@ class SetpointCommand:
     setpoint: Setpoint | AttitudeSetpoint
 
 
-Command = Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand
+Command = Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand | ManualControl
 
 
 # ---- what comes out ----------------------------------------------------------

@@ -39,6 +39,7 @@ from vehicle.interface import (
     ReturnToLaunch,
     SetMode,
     AttitudeSetpoint,
+    ManualControl,
     Setpoint,
     SetpointCommand,
     Severity,
@@ -69,6 +70,9 @@ _RTL_HOME_RADIUS_M = 0.3
 _RTL_HOME_SPEED_MPS = 0.3
 
 
+STICK_MODES = (FlightMode.POSCTL, FlightMode.ALTCTL)
+
+
 class RtlPhase(enum.Enum):
     CLIMB = "climb"
     RETURN = "return"
@@ -96,7 +100,10 @@ class FlightModes:
         self.yaw_ref = 0.0
         self._z_ref_set: float | None = None      # set by a command, applied at the next decision
         self._yaw_ref_set: float | None = None
-        self._setpoint: NedSetpoint | None = None
+        self._setpoint: NedSetpoint | NedAttitude | None = None
+        self._sticks = ManualControl(0.0, 0.0, 0.5, 0.0)
+        self._sticks_time_s = -math.inf
+        self._sticks_centred = (True, True, True)        # horizontal, vertical, yaw: holding
         self._setpoint_time_s = -math.inf
         self._landed_since_s: float | None = 0.0
         self._armed_since_s = 0.0
@@ -121,6 +128,8 @@ class FlightModes:
         self._mark_dirty()
         if isinstance(command, SetpointCommand):
             return self._accept_setpoint(command.setpoint, now, est)
+        if isinstance(command, ManualControl):
+            return self._accept_sticks(command, now)
         result = self._decide(command, now, est)
         if not result.accepted:
             self.commands_rejected += 1
@@ -171,6 +180,9 @@ class FlightModes:
             if mode is FlightMode.OFFBOARD and not self._stream_ok(now, pv):
                 return CommandResult(Result.TEMPORARILY_REJECTED,
                                      "Offboard denied: stream setpoints (> 2 Hz) before switching")
+            if mode in STICK_MODES and not self._sticks_ok(now, pv):
+                return CommandResult(Result.TEMPORARILY_REJECTED,
+                                     f"{mode.name} denied: no manual control input (joystick, MANUAL_CONTROL)")
             if mode is FlightMode.TAKEOFF:
                 self._takeoff_alt_m = pv["MIS_TAKEOFF_ALT"]
             if mode is not self.mode:
@@ -193,6 +205,22 @@ class FlightModes:
         self._setpoint = ned
         self._setpoint_time_s = now
         return CommandResult(Result.ACCEPTED)
+
+    def _accept_sticks(self, sticks: ManualControl, now: float) -> CommandResult:
+        pv = self.params.values()
+        if pv["COM_RC_IN_MODE"] == 0:
+            return CommandResult(Result.DENIED, "manual control ignored: COM_RC_IN_MODE is 0 (RC only)")
+        named = (("pitch", sticks.pitch_stick, -1.0), ("roll", sticks.roll_stick, -1.0),
+                 ("throttle", sticks.throttle, 0.0), ("yaw", sticks.yaw_stick, -1.0))
+        for name, value, low in named:
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or not low <= value <= 1.0:
+                return CommandResult(Result.DENIED, f"manual control rejected: {name} {value!r} outside {low:g}..1")
+        self._sticks = sticks
+        self._sticks_time_s = now
+        return CommandResult(Result.ACCEPTED)
+
+    def _sticks_ok(self, now: float, pv: ParamValues) -> bool:
+        return now - self._sticks_time_s <= pv["COM_RC_LOSS_T"]
 
     def _stream_ok(self, now: float, pv: ParamValues) -> bool:
         return now - self._setpoint_time_s <= min(_OFFBOARD_STREAM_MAX_AGE_S, pv["COM_OF_LOSS_T"])
@@ -233,7 +261,9 @@ class FlightModes:
     def _enter(self, mode: FlightMode, now: float, est: Estimate) -> None:
         previous = self.mode
         self.mode = mode
-        if mode in (FlightMode.HOLD, FlightMode.POSCTL, FlightMode.TAKEOFF, FlightMode.LAND):
+        if mode in STICK_MODES:
+            self._sticks_centred = (True, True, True)    # a deflected stick moves from here
+        if mode in (FlightMode.HOLD, FlightMode.POSCTL, FlightMode.ALTCTL, FlightMode.TAKEOFF, FlightMode.LAND):
             self._capture_hold(est)
             if self.landed:
                 self._set_z_ref(est.z)
@@ -288,6 +318,8 @@ class FlightModes:
             self._initialized = True
         self._refresh_offboard_holds(est)
         self._detect_landing(now, est, pv)
+        if self.mode in STICK_MODES and not self._sticks_ok(now, pv):
+            self._stick_loss(now, est, pv)
         if self.mode is FlightMode.OFFBOARD and now - self._setpoint_time_s > pv["COM_OF_LOSS_T"]:
             self._enter(FlightMode.HOLD, now, est)
             self.notify(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
@@ -364,6 +396,8 @@ class FlightModes:
         timers = [math.inf]
         if self.mode is FlightMode.OFFBOARD:
             timers.append(self._setpoint_time_s + pv["COM_OF_LOSS_T"])
+        if self.mode in STICK_MODES:
+            timers.append(self._sticks_time_s + pv["COM_RC_LOSS_T"])
         if self.landed and self.armed and self._auto_disarm_delay_s(pv) >= 0.0:
             timers.append(self._auto_disarm_since_s(math.inf) + self._auto_disarm_delay_s(pv))
         if not self.landed and self._landed_since_s is not None:
@@ -390,10 +424,12 @@ class FlightModes:
         hold = dict(pos_n_m=self._hold_n, pos_e_m=self._hold_e, speed_max_mps=cruise, yaw_law=YawLaw.HOLD)
         if mode is FlightMode.TAKEOFF:
             return Guidance(True, ZLaw.RAMP, -self._takeoff_alt_m, pv["MPC_TKO_SPEED"], dn, kz, **hold)
-        if self.landed and mode is not FlightMode.OFFBOARD:
-            return Guidance(flying=False)                # idle on the ground
-        if mode in (FlightMode.HOLD, FlightMode.POSCTL):
+        if self.landed and mode is not FlightMode.OFFBOARD and not (mode in STICK_MODES and self._throttle_up()):
+            return Guidance(flying=False)                # idle on the ground (sticks: until throttle up)
+        if mode is FlightMode.HOLD:
             return Guidance(True, ZLaw.RAMP, self._hold_z, up, dn, kz, **hold)
+        if mode in STICK_MODES:
+            return self._stick_guidance(est, pv)
         land = Guidance(True, ZLaw.DESCEND, vz_mps=pv["MPC_LAND_SPEED"], **hold)
         if mode is FlightMode.LAND:
             return land
@@ -465,3 +501,58 @@ class FlightModes:
             rates = dict(p_radps=p, q_radps=q, r_radps=r)
         return Guidance(True, ZLaw.RAMP, self._hold_z, pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"], pv["MQ_Z_P"],
                         thrust_fraction=thrust, yaw_law=YawLaw.HOLD, **rates)
+
+    # -- the sticks: POSCTL and ALTCTL, PX4's stick semantics --
+
+    def _throttle_up(self) -> bool:
+        return self._sticks.throttle > 0.5 + self.params.values()["MPC_HOLD_DZ"]
+
+    def _stick_loss(self, now: float, est: Estimate, pv: ParamValues) -> None:
+        """PX4's manual control loss failsafe: NAV_RCL_ACT once COM_RC_LOSS_T has passed."""
+        action = int(pv["NAV_RCL_ACT"])
+        self.notify(now, Severity.CRITICAL, "Manual control lost")
+        if action == 0 or not self.armed:
+            return
+        target = {1: FlightMode.HOLD, 2: FlightMode.RTL, 3: FlightMode.LAND}[action]
+        self.notify(now, Severity.WARNING, f"Failsafe activated: switching to {target.name}")
+        self._enter(target, now, est)
+
+    def _stick_guidance(self, est: Estimate, pv: ParamValues) -> Guidance:
+        """POSCTL: sticks are body-frame velocities (MPC_VEL_MANUAL at full stick); ALTCTL:
+        they are roll and pitch (MPC_MAN_TILT_MAX). Throttle above or below the centre
+        climbs or descends at up to MPC_Z_VEL_MAX_UP/DN; yaw stick turns at up to
+        MPC_MAN_Y_MAX. A stick back in its deadzone holds where the vehicle is then."""
+        s, dz = self._sticks, pv["MPC_HOLD_DZ"]
+        up, dn, kz = pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"], pv["MQ_Z_P"]
+
+        def shaped(v: float) -> float:                   # outside the deadzone, rescaled to 0..1
+            return 0.0 if abs(v) <= dz else math.copysign((abs(v) - dz) / (1.0 - dz), v) if dz < 1.0 else 0.0
+
+        fwd, right, climb, turn = shaped(s.pitch_stick), shaped(s.roll_stick), shaped(2.0 * s.throttle - 1.0), \
+            shaped(s.yaw_stick)
+        was_h, was_v, was_yaw = self._sticks_centred
+        centred_h, centred_v, centred_yaw = fwd == 0.0 and right == 0.0, climb == 0.0, turn == 0.0
+        if centred_h and not was_h:
+            self._hold_n, self._hold_e = est.x, est.y
+        if centred_v and not was_v:
+            self._hold_z = self.z_ref
+        if centred_yaw and not was_yaw:
+            self._set_yaw_ref(est.yaw)
+        self._sticks_centred = (centred_h, centred_v, centred_yaw)
+        if centred_v:
+            vertical = dict(z_law=ZLaw.RAMP, z_target_m=self._hold_z)
+        else:
+            vertical = dict(z_law=ZLaw.VELOCITY, vz_mps=-climb * (up if climb > 0.0 else dn))
+        yaw = dict(yaw_law=YawLaw.HOLD) if centred_yaw else \
+            dict(yaw_law=YawLaw.RATE, yaw_rate_radps=turn * math.radians(pv["MPC_MAN_Y_MAX"]))
+        if self.mode is FlightMode.ALTCTL:
+            tilt = math.radians(pv["MPC_MAN_TILT_MAX"])
+            horizontal = dict(roll_rad=right * tilt, pitch_rad=-fwd * tilt)     # stick forward: nose down
+        elif centred_h:
+            horizontal = dict(pos_n_m=self._hold_n, pos_e_m=self._hold_e)
+        else:
+            c, sn = math.cos(est.yaw), math.sin(est.yaw)
+            v = pv["MPC_VEL_MANUAL"]
+            horizontal = dict(vel_n_mps=v * (c * fwd - sn * right), vel_e_mps=v * (sn * fwd + c * right))
+        return Guidance(True, z_up_mps=up, z_down_mps=dn, z_gain=kz, speed_max_mps=pv["MPC_VEL_MANUAL"],
+                        **vertical, **yaw, **horizontal)

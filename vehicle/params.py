@@ -70,6 +70,13 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("MPC_LAND_SPEED", 0.7, 0.1, 3.0, "m/s", "landing descent rate"),
     ParamDef("RTL_RETURN_ALT", 30.0, 0.5, 500.0, "m", "return altitude above home"),
     ParamDef("COM_OF_LOSS_T", 1.0, 0.1, 60.0, "s", "offboard setpoint loss timeout -> HOLD"),
+    ParamDef("COM_RC_IN_MODE", 3.0, 0.0, 4.0, "", "stick input: 0 RC only (none in simulation), 1-4 MANUAL_CONTROL too", integer=True),
+    ParamDef("COM_RC_LOSS_T", 0.5, 0.0, 35.0, "s", "manual control (stick) loss timeout -> NAV_RCL_ACT"),
+    ParamDef("NAV_RCL_ACT", 2.0, 0.0, 3.0, "", "on stick loss in a stick mode: 0 none, 1 hold, 2 return, 3 land", integer=True),
+    ParamDef("MPC_VEL_MANUAL", 10.0, 1.0, 20.0, "m/s", "horizontal speed at full stick (POSCTL)"),
+    ParamDef("MPC_MAN_TILT_MAX", 35.0, 1.0, 70.0, "deg", "tilt at full stick (ALTCTL)"),
+    ParamDef("MPC_MAN_Y_MAX", 150.0, 1.0, 400.0, "deg/s", "yaw rate at full stick"),
+    ParamDef("MPC_HOLD_DZ", 0.1, 0.0, 1.0, "", "stick deadzone: inside it a stick is centred"),
     ParamDef("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "disarm this long after landing (-1: never)"),
     ParamDef("COM_DISARM_PRFLT", 10.0, -1.0, 60.0, "s", "disarm if armed on the ground without takeoff (-1: never)"),
 )

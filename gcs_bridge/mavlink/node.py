@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
+from gcs_bridge.mavlink.manual import ManualControlService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.params import ParamService
@@ -101,6 +102,7 @@ class MavlinkNode:
         self.commands = CommandService(vehicle, ctx, self.texts)
         self.params = ParamService(vehicle, ctx, self.texts, burst=param_burst, period_s=param_period_s)
         self.offboard = OffboardService(vehicle, ctx, self.texts)
+        self.manual = ManualControlService(vehicle, ctx, self.texts)
         self.mission = MissionService(ctx, self.texts, getattr(vehicle, "plans", None))   # the vehicle's own plans
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
@@ -136,6 +138,8 @@ class MavlinkNode:
             out = self.commands.handle(msg, now_s, peer, self.links[peer.link])
         elif kind in _OFFBOARD_TYPES:
             out = self.offboard.handle(msg, now_s, peer)
+        elif kind == "MANUAL_CONTROL":
+            out = self.manual.handle(msg, now_s, peer)
         elif kind in _PARAM_TYPES:
             out = self.params.handle(msg, now_s, peer)
         elif kind in _MISSION_TYPES:
@@ -160,7 +164,7 @@ class MavlinkNode:
 
     def deadline(self) -> float | None:
         times = [link.streams.deadline() for link in self.links.values()]
-        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline()]
+        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline()]
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
@@ -176,6 +180,7 @@ class MavlinkNode:
                 out.extend(Outgoing(encode(name, snapshot, comm), OnLink(link.name)) for name in due)
         out.extend(self.params.on_timer(now_s))
         out.extend(self.offboard.on_timer(now_s))
+        out.extend(self.manual.on_timer(now_s))
         out.extend(self.mission.on_timer(now_s))
         self.counters.sent += len(out)
         return out

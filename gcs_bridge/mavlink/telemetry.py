@@ -138,6 +138,7 @@ def _heading_cdeg(yaw_rad: float) -> int:
 # POSCTL says MANUAL_INPUT (it is a stick mode without sticks here).
 _MODE_FLAGS = {
     FlightMode.POSCTL: mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+    FlightMode.ALTCTL: mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
     FlightMode.OFFBOARD: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
     FlightMode.TAKEOFF: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
     FlightMode.HOLD: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
