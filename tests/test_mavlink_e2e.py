@@ -210,7 +210,10 @@ def test_qgroundcontrol_style_connect_leaves_no_request_unanswered(mavquad_vehic
         ack = c.command(mavlink2.MAV_CMD_REQUEST_MESSAGE, 395, expect=mavlink2.MAV_RESULT_UNSUPPORTED)   # COMPONENT_INFORMATION
         assert ack.target_system == 255 and ack.target_component == 190
         c.command(mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAVLINK_MSG_ID_HOME_POSITION)
-        c.command(mavlink2.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, 0, 0, 0, expect=mavlink2.MAV_RESULT_UNSUPPORTED)
+        # "Go to location" on the ground: refused for now, with PX4's kind of answer and the reason
+        c.command(mavlink2.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, 0, 0, 0,
+                  expect=mavlink2.MAV_RESULT_TEMPORARILY_REJECTED)
+        assert any("not in the air" in t for t in c.texts)
 
         payload = bytearray(251)
         payload[3] = 4                                     # FTP OpenFileRO

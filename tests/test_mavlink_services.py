@@ -147,8 +147,9 @@ def test_vehicle_refusal_is_acked_with_its_result_and_reason(node, vehicle):
 
 
 def test_unknown_command_is_unsupported(node, vehicle):
-    out = node.handle(command_long(mavlink2.MAV_CMD_DO_REPOSITION, -1, 0, 0, NAN, 0, 0, 0), 1.0, GCS)
-    assert [(a.command, a.result) for a in acks(out)] == [(mavlink2.MAV_CMD_DO_REPOSITION, mavlink2.MAV_RESULT_UNSUPPORTED)]
+    out = node.handle(command_long(mavlink2.MAV_CMD_DO_FLIGHTTERMINATION, 1, 0, 0, NAN, 0, 0, 0), 1.0, GCS)
+    assert [(a.command, a.result) for a in acks(out)] == [(mavlink2.MAV_CMD_DO_FLIGHTTERMINATION,
+                                                            mavlink2.MAV_RESULT_UNSUPPORTED)]
     assert vehicle.submitted == []
 
 

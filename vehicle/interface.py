@@ -163,6 +163,32 @@ class AttitudeSetpoint:
 
 
 @dataclass(frozen=True, slots=True)
+class Reposition:
+    """Go to a point and hold there (DO_REPOSITION, QGC's "Go to location" and Pause).
+
+    Local NED metres from home; None keeps that axis where the vehicle is now (so a
+    reposition that keeps every axis is QGC's Pause).
+    ``speed_mps`` None: MPC_XY_CRUISE (or the DO_CHANGE_SPEED one). ``change_mode``:
+    switch to HOLD first, as PX4 does with MAV_DO_REPOSITION_FLAGS_CHANGE_MODE; without
+    it the reposition applies only in HOLD."""
+
+    north_m: float | None = None
+    east_m: float | None = None
+    down_m: float | None = None
+    speed_mps: float | None = None
+    yaw_rad: float | None = None
+    change_mode: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class ChangeSpeed:
+    """DO_CHANGE_SPEED: the horizontal speed of HOLD repositions and RTL's return.
+    None goes back to MPC_XY_CRUISE."""
+
+    speed_mps: float | None
+
+
+@dataclass(frozen=True, slots=True)
 class ManualControl:
     """Sticks (MANUAL_CONTROL, a joystick or QGC's virtual one), as PX4 reads them.
 
@@ -212,7 +238,8 @@ class SetpointCommand:
     setpoint: Setpoint | AttitudeSetpoint
 
 
-Command = Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand | ManualControl
+Command = (Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand | ManualControl
+           | Reposition | ChangeSpeed)
 
 
 # ---- what comes out ----------------------------------------------------------

@@ -39,7 +39,9 @@ from vehicle.interface import (
     ReturnToLaunch,
     SetMode,
     AttitudeSetpoint,
+    ChangeSpeed,
     ManualControl,
+    Reposition,
     Setpoint,
     SetpointCommand,
     Severity,
@@ -101,6 +103,8 @@ class FlightModes:
         self._z_ref_set: float | None = None      # set by a command, applied at the next decision
         self._yaw_ref_set: float | None = None
         self._setpoint: NedSetpoint | NedAttitude | None = None
+        self._cruise_mps: float | None = None             # DO_CHANGE_SPEED's, else MPC_XY_CRUISE
+        self._reposition_mps: float | None = None         # the current reposition's, in HOLD
         self._sticks = ManualControl(0.0, 0.0, 0.5, 0.0)
         self._sticks_time_s = -math.inf
         self._sticks_centred = (True, True, True)        # horizontal, vertical, yaw: holding
@@ -130,6 +134,11 @@ class FlightModes:
             return self._accept_setpoint(command.setpoint, now, est)
         if isinstance(command, ManualControl):
             return self._accept_sticks(command, now)
+        if isinstance(command, Reposition):
+            result = self._reposition(command, now, est)
+            if not result.accepted:
+                self.commands_rejected += 1
+            return result
         result = self._decide(command, now, est)
         if not result.accepted:
             self.commands_rejected += 1
@@ -188,7 +197,43 @@ class FlightModes:
             if mode is not self.mode:
                 self._enter(mode, now, est)
             return CommandResult(Result.ACCEPTED)
+        if isinstance(command, ChangeSpeed):
+            speed = command.speed_mps
+            if speed is not None and not (math.isfinite(speed) and 0.0 < speed <= pv["MPC_XY_VEL_MAX"]):
+                return CommandResult(Result.DENIED, f"Speed change denied: {speed!r} m/s is not in (0, MPC_XY_VEL_MAX]")
+            self._cruise_mps = speed
+            return CommandResult(Result.ACCEPTED)
         return CommandResult(Result.UNSUPPORTED, f"unsupported command {type(command).__name__}")
+
+    def _reposition(self, rp: Reposition, now: float, est: Estimate) -> CommandResult:
+        """PX4's reposition: a new hold point, reached at the given speed."""
+        pv = self.params.values()
+        values = [("north", rp.north_m), ("east", rp.east_m), ("down", rp.down_m), ("speed", rp.speed_mps),
+                  ("yaw", rp.yaw_rad)]
+        for name, v in values:
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)):
+                return CommandResult(Result.DENIED, f"Reposition denied: {name} is not a finite number ({v!r})")
+        if not self.armed or self.landed:
+            return CommandResult(Result.TEMPORARILY_REJECTED, "Reposition denied: not in the air")
+        if rp.speed_mps is not None and not 0.0 < rp.speed_mps <= pv["MPC_XY_VEL_MAX"]:
+            return CommandResult(Result.DENIED, f"Reposition denied: speed {rp.speed_mps:g} m/s > MPC_XY_VEL_MAX")
+        # PX4's navigator: an axis not given is where the vehicle is now (so all kept is a pause)
+        n = est.x if rp.north_m is None else rp.north_m
+        e = est.y if rp.east_m is None else rp.east_m
+        if math.hypot(n, e) > pv["MQ_POS_MAX"]:
+            return CommandResult(Result.DENIED, f"Reposition denied: {math.hypot(n, e):.0f} m from home > MQ_POS_MAX")
+        if rp.down_m is not None and not -pv["MQ_ALT_MAX"] <= rp.down_m <= -TAKEOFF_DETECT_ALT_M:
+            return CommandResult(Result.DENIED, f"Reposition denied: altitude {-rp.down_m:.1f} m is out of range")
+        if self.mode is not FlightMode.HOLD:
+            if not rp.change_mode:
+                return CommandResult(Result.TEMPORARILY_REJECTED, "Reposition ignored: not in HOLD")
+            self._enter(FlightMode.HOLD, now, est)
+        self._hold_n, self._hold_e = n, e
+        self._hold_z = est.z if rp.down_m is None else rp.down_m
+        if rp.yaw_rad is not None:
+            self._set_yaw_ref(rp.yaw_rad)
+        self._reposition_mps = rp.speed_mps
+        return CommandResult(Result.ACCEPTED)
 
     def _accept_setpoint(self, sp: Setpoint | AttitudeSetpoint, now: float, est: Estimate) -> CommandResult:
         if isinstance(sp, AttitudeSetpoint):
@@ -261,6 +306,7 @@ class FlightModes:
     def _enter(self, mode: FlightMode, now: float, est: Estimate) -> None:
         previous = self.mode
         self.mode = mode
+        self._reposition_mps = None
         if mode in STICK_MODES:
             self._sticks_centred = (True, True, True)    # a deflected stick moves from here
         if mode in (FlightMode.HOLD, FlightMode.POSCTL, FlightMode.ALTCTL, FlightMode.TAKEOFF, FlightMode.LAND):
@@ -420,8 +466,9 @@ class FlightModes:
     def _guidance(self, est: Estimate, pv: ParamValues) -> Guidance:
         mode = self.mode
         up, dn, kz = pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"], pv["MQ_Z_P"]
-        cruise = pv["MPC_XY_CRUISE"]
-        hold = dict(pos_n_m=self._hold_n, pos_e_m=self._hold_e, speed_max_mps=cruise, yaw_law=YawLaw.HOLD)
+        cruise = self._cruise_mps or pv["MPC_XY_CRUISE"]
+        hold = dict(pos_n_m=self._hold_n, pos_e_m=self._hold_e, speed_max_mps=self._reposition_mps or cruise,
+                    yaw_law=YawLaw.HOLD)
         if mode is FlightMode.TAKEOFF:
             return Guidance(True, ZLaw.RAMP, -self._takeoff_alt_m, pv["MPC_TKO_SPEED"], dn, kz, **hold)
         if self.landed and mode is not FlightMode.OFFBOARD and not (mode in STICK_MODES and self._throttle_up()):

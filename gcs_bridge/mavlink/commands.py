@@ -200,6 +200,14 @@ class CommandService:
     def _say(self, severity: Severity, text: str) -> list[Outgoing]:
         return [Outgoing(m, EVERYONE) for m in self._texts.encode(severity, text)]
 
+    def submit_refusal(self, reason: str, result: Result = Result.DENIED) -> tuple[list[Outgoing], CommandResult]:
+        """A registered handler's refusal of a command it could not read: said and answered."""
+        return self._say(Severity.WARNING, reason), CommandResult(result, reason)
+
+    def submit(self, command: Command, what: str) -> tuple[list[Outgoing], CommandResult]:
+        """Submit to the vehicle; a refusal is also said in a STATUSTEXT (for registered handlers)."""
+        return self._submit(command, what)
+
     def _submit(self, command: Command, what: str) -> tuple[list[Outgoing], CommandResult]:
         result = self._vehicle.submit(command)
         out: list[Outgoing] = []

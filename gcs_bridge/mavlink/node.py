@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
+from gcs_bridge.mavlink.flyview import FlyViewCommands
 from gcs_bridge.mavlink.manual import ManualControlService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
@@ -103,6 +104,7 @@ class MavlinkNode:
         self.params = ParamService(vehicle, ctx, self.texts, burst=param_burst, period_s=param_period_s)
         self.offboard = OffboardService(vehicle, ctx, self.texts)
         self.manual = ManualControlService(vehicle, ctx, self.texts)
+        self.flyview = FlyViewCommands(self.commands, ctx)
         self.mission = MissionService(ctx, self.texts, getattr(vehicle, "plans", None))   # the vehicle's own plans
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
