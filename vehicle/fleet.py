@@ -178,10 +178,11 @@ class Fleet(SteppedTime):
         est = self._estimate()
         self._control_steps += 1
         guidance = Guidance(**self._guidance)
+        remaining = remaining_fraction(self.consumed_mah, self._capacity, ARRAY)
         woke = self._dirty | wake(Watch(**self._watch), guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
-                                  self._z_ref, ARRAY)
+                                  self._z_ref, remaining, ARRAY)
         if woke.any():
-            self._decide(np.flatnonzero(woke), now, est)
+            self._decide(np.flatnonzero(woke), now, est, np.broadcast_to(remaining, (self.n,)))
         ref, self._z_ref, self._yaw_ref = shape_reference(guidance, self._z_ref, self._yaw_ref, est.z, est.yaw,
                                                           self.control_dt_s, ARRAY)
         armed = self.armed
@@ -203,7 +204,7 @@ class Fleet(SteppedTime):
         self.supply_voltage_v = np.minimum(self._voltage_max, battery_voltage_v(
             self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY))
 
-    def _decide(self, woke: np.ndarray, now: float, est: Estimate) -> None:
+    def _decide(self, woke: np.ndarray, now: float, est: Estimate, remaining: np.ndarray) -> None:
         """The modes of the vehicles that woke decide; their decisions go into the arrays."""
         columns = np.array(dataclasses.astuple(est))[:, woke].T.tolist()
         g_cols, w_cols, gain_cols = self._guidance, self._watch, self._gains
@@ -211,7 +212,7 @@ class Fleet(SteppedTime):
         for k, col in zip(woke.tolist(), columns):
             vehicle = self._vehicles[k]
             modes = vehicle.modes
-            modes.decide(now, Estimate(*col), float(z_ref[k]), float(yaw_ref[k]))
+            modes.decide(now, Estimate(*col), float(z_ref[k]), float(yaw_ref[k]), float(remaining[k]))
             z_ref[k], yaw_ref[k] = modes.z_ref, modes.yaw_ref
             self.armed[k] = modes.armed
             g, w = modes.guidance, modes.watch

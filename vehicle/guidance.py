@@ -85,6 +85,7 @@ class Watch:
     near_speed_mps: float = 0.0            # ... and slower than this horizontally
     ground_change: bool = False            # on-the-ground differs from ground_seen
     ground_seen: bool = False
+    battery_below: float = -math.inf       # the battery's remaining fraction below this
 
 
 def on_ground(z_d_m, vz_d_mps, ns=SCALAR):
@@ -122,11 +123,11 @@ def shape_reference(g: Guidance, z_ref, yaw_ref, z_d_m, yaw_rad, dt_s: float, ns
 
 
 def wake(w: Watch, g: Guidance, now_s: float, x_n_m, y_e_m, z_d_m, vx_n_mps, vy_e_mps, vz_d_mps, z_ref,
-         ns=SCALAR):
+         battery_remaining, ns=SCALAR):
     """Whether the mode must decide again now (a bool, or one per vehicle)."""
     timer = now_s >= w.at_s
     altitude = (z_d_m <= w.z_at_most_m) & (abs(z_ref - g.z_target_m) < w.z_ref_within_m)
     near = (ns.hypot(x_n_m - g.pos_n_m, y_e_m - g.pos_e_m) < w.near_radius_m) \
         & (ns.hypot(vx_n_mps, vy_e_mps) < w.near_speed_mps)
     ground = w.ground_change & (on_ground(z_d_m, vz_d_mps, ns) != w.ground_seen)
-    return timer | altitude | near | ground
+    return timer | altitude | near | ground | (battery_remaining < w.battery_below)

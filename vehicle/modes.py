@@ -75,6 +75,15 @@ _RTL_HOME_SPEED_MPS = 0.3
 STICK_MODES = (FlightMode.POSCTL, FlightMode.ALTCTL)
 
 
+class BatteryLevel(enum.IntEnum):
+    """PX4's battery warning levels (battery_status.warning)."""
+
+    OK = 0
+    LOW = 1
+    CRITICAL = 2
+    EMERGENCY = 3
+
+
 class RtlPhase(enum.Enum):
     CLIMB = "climb"
     RETURN = "return"
@@ -103,6 +112,7 @@ class FlightModes:
         self._z_ref_set: float | None = None      # set by a command, applied at the next decision
         self._yaw_ref_set: float | None = None
         self._setpoint: NedSetpoint | NedAttitude | None = None
+        self.battery_level = BatteryLevel.OK
         self._cruise_mps: float | None = None             # DO_CHANGE_SPEED's, else MPC_XY_CRUISE
         self._reposition_mps: float | None = None         # the current reposition's, in HOLD
         self._sticks = ManualControl(0.0, 0.0, 0.5, 0.0)
@@ -340,17 +350,17 @@ class FlightModes:
 
     # ---------------------------------------------------------------- decisions
 
-    def update(self, now: float, est: Estimate, dt: float) -> Reference | None:
+    def update(self, now: float, est: Estimate, dt: float, battery_remaining: float = 1.0) -> Reference | None:
         """One control step of a solo vehicle: decide if due, then shape the reference.
         Returns the controller's reference, or None when the rotors should idle
         (armed on the ground) or stop (disarmed)."""
         if self.dirty or wake(self.watch, self.guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
-                              self.z_ref):
-            self.decide(now, est, self.z_ref, self.yaw_ref)
+                              self.z_ref, battery_remaining):
+            self.decide(now, est, self.z_ref, self.yaw_ref, battery_remaining)
         ref, self.z_ref, self.yaw_ref = shape_reference(self.guidance, self.z_ref, self.yaw_ref, est.z, est.yaw, dt)
         return ref if self.armed and self.guidance.flying else None
 
-    def decide(self, now: float, est: Estimate, z_ref: float, yaw_ref: float) -> None:
+    def decide(self, now: float, est: Estimate, z_ref: float, yaw_ref: float, battery_remaining: float = 1.0) -> None:
         """Decide now: transitions, then the guidance and the watch until the next
         decision. ``z_ref`` and ``yaw_ref`` are the shaper's values now; the
         (possibly changed) values are left in ``self.z_ref`` and ``self.yaw_ref``."""
@@ -366,6 +376,7 @@ class FlightModes:
         self._detect_landing(now, est, pv)
         if self.mode in STICK_MODES and not self._sticks_ok(now, pv):
             self._stick_loss(now, est, pv)
+        self._battery_failsafe(now, est, pv, battery_remaining)
         if self.mode is FlightMode.OFFBOARD and now - self._setpoint_time_s > pv["COM_OF_LOSS_T"]:
             self._enter(FlightMode.HOLD, now, est)
             self.notify(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
@@ -449,7 +460,8 @@ class FlightModes:
         if not self.landed and self._landed_since_s is not None:
             timers.append(self._landed_since_s + _LANDED_TIME_S)
         at_s = min(timers)
-        ground = dict(ground_change=not self.landed, ground_seen=self._landed_since_s is not None)
+        battery = dict(battery_below=self._next_battery_threshold(pv))
+        ground = dict(ground_change=not self.landed, ground_seen=self._landed_since_s is not None, **battery)
         if self.landed:                                  # takeoff detection
             return Watch(at_s=at_s, z_at_most_m=math.nextafter(-TAKEOFF_DETECT_ALT_M, -math.inf), **ground)
         if self.armed and self.mode is FlightMode.TAKEOFF:
@@ -603,3 +615,38 @@ class FlightModes:
             horizontal = dict(vel_n_mps=v * (c * fwd - sn * right), vel_e_mps=v * (sn * fwd + c * right))
         return Guidance(True, z_up_mps=up, z_down_mps=dn, z_gain=kz, speed_max_mps=pv["MPC_VEL_MANUAL"],
                         **vertical, **yaw, **horizontal)
+
+    # -- the battery failsafe: PX4's levels and COM_LOW_BAT_ACT --
+
+    def _next_battery_threshold(self, pv: ParamValues) -> float:
+        """The remaining fraction below which the next level begins (-inf after the last)."""
+        thresholds = {BatteryLevel.OK: pv["BAT_LOW_THR"], BatteryLevel.LOW: pv["BAT_CRIT_THR"],
+                      BatteryLevel.CRITICAL: pv["BAT_EMERGEN_THR"]}
+        return thresholds.get(self.battery_level, -math.inf)
+
+    def _battery_failsafe(self, now: float, est: Estimate, pv: ParamValues, remaining: float) -> None:
+        level = (BatteryLevel.EMERGENCY if remaining < pv["BAT_EMERGEN_THR"] else
+                 BatteryLevel.CRITICAL if remaining < pv["BAT_CRIT_THR"] else
+                 BatteryLevel.LOW if remaining < pv["BAT_LOW_THR"] else BatteryLevel.OK)
+        if level <= self.battery_level:
+            return                                     # levels only rise (a sagging pack recovers a little)
+        self.battery_level = level
+        action = int(pv["COM_LOW_BAT_ACT"])
+        flying = self.armed and not self.landed
+        if level is BatteryLevel.LOW:
+            self.notify(now, Severity.WARNING, "Low battery level! Return advised")
+        elif level is BatteryLevel.CRITICAL:
+            if flying and action == 2:
+                self.notify(now, Severity.CRITICAL, "Critical battery level! Landing")
+                self._enter(FlightMode.LAND, now, est)
+            elif flying and action == 3:
+                self.notify(now, Severity.CRITICAL, "Critical battery level! Executing RTL")
+                self._enter(FlightMode.RTL, now, est)
+            else:
+                self.notify(now, Severity.CRITICAL, "Critical battery level! Landing advised")
+        else:
+            if flying and action in (2, 3):
+                self.notify(now, Severity.EMERGENCY, "Emergency battery level! Landing immediately")
+                self._enter(FlightMode.LAND, now, est)
+            else:
+                self.notify(now, Severity.EMERGENCY, "Emergency battery level! Land now")

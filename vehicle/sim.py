@@ -149,7 +149,8 @@ class Vehicle(SteppedTime):
             self._gains = Gains.from_params(pv)
             self._gains_for = pv
         est = self.plant.estimate()
-        ref = self.modes.update(self.time_s, est, self.control_dt_s)
+        ref = self.modes.update(self.time_s, est, self.control_dt_s,
+                                remaining_fraction(self._consumed_mah, self.airframe.capacity_mah))
         self._control_steps += 1
         af = self.airframe
         if not self.modes.armed:
