@@ -7,6 +7,15 @@ place, so a script that talks to the API port gets its replies while MAVSDK on
 14540 keeps its stream. Outgoing frames leave from the bound port, so clients
 that reply to the source address reach us.
 
+Outgoing frames are bundled, as PX4's mavlink module does over UDP: what a
+link sends to one address at one instant (one timer run, one batch of
+replies) is held by ``queue`` and leaves on ``flush`` as one datagram of
+whole frames, up to :data:`MAX_BUNDLE_BYTES`, then the next. One ``sendto``
+per instant and address instead of one per frame; every receiver we know
+(pymavlink, MAVSDK, MAVProxy, QGroundControl) parses every frame of a
+datagram. Frames to one address keep their order (and so their sequence
+numbers) across datagrams; counters and the tlog still count frames.
+
 Incoming datagrams are parsed by a robust pymavlink parser kept per peer. A
 datagram carries whole frames: bytes left over at its end (a truncated frame)
 are counted and dropped, never carried into the next datagram. Bad CRCs, bad
@@ -59,6 +68,10 @@ RESERVED_PORTS = frozenset(
 )
 
 MAX_DATAGRAM = 65535
+# Frames bundled into one outgoing datagram: under Ethernet's 1500-byte MTU with
+# IPv4/UDP headers and room for tunnels, so a bundle is never fragmented on the way.
+# A MAVLink 2 frame is at most 280 bytes, so any frame fits.
+MAX_BUNDLE_BYTES = 1400
 MAX_DATAGRAMS_PER_POLL = 256   # bound the input work of one poll (all sockets together) under a flood
 MAX_PEERS = 16                 # per link; least recently heard is dropped beyond this
 FD_HEADROOM = 64               # file descriptors a swarm process needs besides its sockets (zenoh, logs, epoll)
@@ -115,7 +128,7 @@ class LinkCounters:
     bad_in: int = 0          # bad frames, truncated tails, unknown messages
     foreign_in: int = 0      # frames for another system, dropped undecoded (routing, not an error)
     frames_out: int = 0
-    datagrams_out: int = 0
+    datagrams_out: int = 0   # sendto calls that succeeded (a bundle of frames each)
     send_errors: int = 0
     receive_errors: int = 0
 
@@ -151,6 +164,7 @@ class UdpLink:
         self._tlog = tlog
         self._wall_clock = wall_clock
         self.counters = LinkCounters()
+        self._pending: dict[Address, list[bytes]] = {}   # per address, the frames queued since the last flush
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -245,21 +259,89 @@ class UdpLink:
         out.extend(self.peers)
         return out
 
-    def send(self, msg: mavlink2.MAVLink_message, to: list[Address] | None = None) -> None:
-        """Send to the given addresses, or to every destination of this link."""
-        targets = self.destinations() if to is None else to
-        if not targets:
+    def queue(self, msg: mavlink2.MAVLink_message, to: Address | None = None) -> None:
+        """Frame ``msg`` now (it takes the next sequence number) and hold it for
+        :meth:`flush`: for one address, or for every destination of this link.
+        With nobody to send to it is not framed (nor counted)."""
+        if to is None and self.destination is None and not self.peers:
             return
-        frame = self.pack(msg)
-        for addr in targets:
-            try:
-                self._sock.sendto(frame, addr)
-                self.counters.datagrams_out += 1
-            except OSError:   # full buffer, unreachable: a lost datagram, as on a radio link
-                self.counters.send_errors += 1
+        self.queue_frames(self.pack(msg), to)
+
+    def queue_frames(self, frames: bytes, to: Address | None = None) -> None:
+        """Hold frames already packed on this link (whole frames, at most
+        MAX_BUNDLE_BYTES together) for :meth:`flush`; they stay in one datagram."""
+        pending = self._pending
+        if to is not None:
+            held = pending.get(to)
+            if held is None:
+                pending[to] = [frames]
+            else:
+                held.append(frames)
+            return
+        if self.destination is not None:
+            held = pending.get(self.destination)
+            if held is None:
+                pending[self.destination] = [frames]
+            else:
+                held.append(frames)
+        for addr in self.peers:
+            held = pending.get(addr)
+            if held is None:
+                pending[addr] = [frames]
+            else:
+                held.append(frames)
+
+    def flush(self) -> None:
+        """Send what was queued: per address, as few datagrams as MAX_BUNDLE_BYTES allows."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, {}
+        sock, counters = self._sock, self.counters
+        for addr, pieces in pending.items():
+            for datagram in bundles(pieces):
+                try:
+                    sock.sendto(datagram, addr)
+                    counters.datagrams_out += 1
+                except OSError:   # full buffer, unreachable: a lost datagram, as on a radio link
+                    counters.send_errors += 1
+
+    def send(self, msg: mavlink2.MAVLink_message, to: list[Address] | None = None) -> None:
+        """Send at once to the given addresses, or to every destination of this
+        link (with whatever was queued before)."""
+        if to is None:
+            self.queue(msg)
+        elif to:
+            frame = self.pack(msg)
+            for addr in to:
+                self.queue_frames(frame, addr)
+        self.flush()
 
     def close(self) -> None:
         self._sock.close()
+
+
+def bundles(pieces: list[bytes], limit: int = MAX_BUNDLE_BYTES) -> list[bytes]:
+    """Consecutive pieces (each whole frames) joined into datagrams of at most
+    ``limit`` bytes; a piece longer than ``limit`` travels alone. Order is kept."""
+    if len(pieces) == 1:
+        return pieces
+    total = 0
+    for piece in pieces:
+        total += len(piece)
+    if total <= limit:
+        return [b"".join(pieces)]
+    out: list[bytes] = []
+    group: list[bytes] = []
+    size = 0
+    for piece in pieces:
+        if group and size + len(piece) > limit:
+            out.append(b"".join(group))
+            group, size = [], 0
+        group.append(piece)
+        size += len(piece)
+    if group:
+        out.append(b"".join(group))
+    return out
 
 
 def ensure_open_file_limit(sockets: int) -> int:
@@ -350,41 +432,58 @@ class VehicleEndpoint:
         return self.node.deadline()
 
     def run_timers(self, now_s: float) -> None:
-        """The vehicle's events, then every stream and service timer due at now_s."""
-        self.send_events()
-        self.deliver(self.node.on_timer(now_s, self.vehicle.snapshot()))
+        """The vehicle's events, then every stream and service timer due at now_s:
+        per link and address, one bundle."""
+        self._queue_events()
+        self._queue(self.node.on_timer(now_s, self.vehicle.snapshot()))
+        self.flush()
 
     def send_events(self) -> None:
+        self._queue_events()
+        self.flush()
+
+    def _queue_events(self) -> None:
         events, self._event_cursor = self.vehicle.events_since(self._event_cursor)
         if events:
-            self.deliver(self.node.events(events))
+            self._queue(self.node.events(events))
 
     def receive(self, link: UdpLink, now_s: float, max_datagrams: int) -> int:
         """Handle what one of this endpoint's links has (at most max_datagrams);
-        returns how many datagrams that took from the socket."""
+        returns how many datagrams that took from the socket. The replies to
+        all of it leave together, after it."""
         c = link.counters
         before = c.datagrams_in + c.receive_errors
         messages, bad = link.receive(max_datagrams)
         if bad:
             self.node.note_bad_frames(bad)
         for addr, msg in messages:
-            self.deliver(self.node.handle(msg, now_s, Peer(link.name, addr)))
+            self._queue(self.node.handle(msg, now_s, Peer(link.name, addr)))
+        self.flush()
         return c.datagrams_in + c.receive_errors - before
 
     def deliver(self, outgoing: list[Outgoing]) -> None:
+        """Send ``outgoing`` now (each to whom its ``to`` says)."""
+        self._queue(outgoing)
+        self.flush()
+
+    def _queue(self, outgoing: list[Outgoing]) -> None:
         for item in outgoing:
             to = item.to
             if isinstance(to, Peer):
                 link = self.links.get(to.link)
                 if link is not None:
-                    link.send(item.message, [to.address])
+                    link.queue(item.message, to.address)
             elif isinstance(to, OnLink):
                 link = self.links.get(to.link)
                 if link is not None:
-                    link.send(item.message)
+                    link.queue(item.message)
             else:
                 for link in self.links.values():
-                    link.send(item.message)
+                    link.queue(item.message)
+
+    def flush(self) -> None:
+        for link in self.links.values():
+            link.flush()
 
     def close(self) -> None:
         for link in self.links.values():
