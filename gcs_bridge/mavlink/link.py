@@ -53,6 +53,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink import layout
+from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
@@ -158,7 +159,8 @@ class UdpLink:
         self._sock.setblocking(False)
         self.bound: Address = self._sock.getsockname()
         self.sysid = sysid
-        self._mav = mavlink2.MAVLink(None, sysid, compid)
+        self.framer = Framer(sysid, compid)      # frames and sequence numbers of everything this link sends
+        self._mav = mavlink2.MAVLink(None, sysid, compid)   # pymavlink's packer, for a link that signs
         self._parsers: dict[Address, mavlink2.MAVLink] = {}
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self._tlog = tlog
@@ -247,8 +249,15 @@ class UdpLink:
     # ---- send ----------------------------------------------------------------
 
     def pack(self, msg: mavlink2.MAVLink_message) -> bytes:
-        frame = msg.pack(self._mav)
-        self._mav.seq = (self._mav.seq + 1) % 256
+        """``msg`` as this link's next frame (framing.Framer; pymavlink's own
+        pack on a link that signs, with the same sequence numbers)."""
+        mav = self._mav
+        if mav.signing.sign_outgoing:
+            mav.seq = self.framer.seq
+            frame = msg.pack(mav)
+            self.framer.seq = (mav.seq + 1) & 0xFF
+        else:
+            frame = self.framer.frame(msg)
         self.counters.frames_out += 1
         if self._tlog is not None:
             self._tlog.write(frame, self._wall_clock())
