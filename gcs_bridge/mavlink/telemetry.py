@@ -5,7 +5,9 @@ Two sans-I/O pieces, no sockets and no clock:
 * one encoder per stream, ``encode_<name>(snapshot, ctx) -> MAVLink_message``.
   Every value comes from the one snapshot passed in, so the messages sent at
   one instant agree with each other. ``ENCODERS`` maps the MAVLink message name
-  to its encoder; the zenoh mirror reuses the same table.
+  to its encoder; the zenoh mirror reuses the same table. The field math is
+  :mod:`gcs_bridge.mavlink.fields`, which the swarm's batch encoder runs on
+  a whole fleet's arrays.
 * :class:`StreamScheduler`: per-link stream rates on absolute time slots
   (slot k of a stream at rate r is at k/r seconds of simulated time), so the
   schedule never drifts however late the caller is, and SET_MESSAGE_INTERVAL
@@ -27,16 +29,14 @@ from dataclasses import dataclass, field, replace
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs_bridge.mavlink import fields
+from gcs_bridge.mavlink.fields import SCALAR_FIELDS, UINT16_MAX
 from gcs_bridge.mavlink.geodesy import MapReference, project, reproject
-
-from vehicle.interface import FlightMode, Snapshot
+from vehicle.interface import Snapshot
 
 
 # PX4 SITL's default home (Zurich Irchel park), so logs and screenshots look familiar.
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
-
-UINT16_MAX = 0xFFFF
-INT16_MAX = 0x7FFF
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,249 +116,42 @@ def ned_from_lat_lon(ctx: TelemetryContext, lat_deg: float, lon_deg: float) -> t
     return project(ctx.map_ref, lat_deg, lon_deg)
 
 
-def _e7(deg: float) -> int:
-    return int(round(deg * 1e7))
-
-
 def _clamp_int(value: float, lo: int, hi: int) -> int:
-    if not math.isfinite(value):
-        return 0
-    return max(lo, min(hi, int(round(value))))
+    """Round half to even and clamp; 0 for NaN or an infinity."""
+    return SCALAR_FIELDS.clamp_int(value, lo, hi)
 
 
-def _heading_cdeg(yaw_rad: float) -> int:
-    """Yaw -> 0..35999 centidegrees."""
-    return int(round(math.degrees(yaw_rad) * 100.0)) % 36000
-
-
-# ---- HEARTBEAT ---------------------------------------------------------------
-
-# PX4's base_mode bits per mode (commander's get_mavlink_mode_state): every mode
-# we fly is stabilized and guided; the auto modes and offboard also say AUTO,
-# POSCTL says MANUAL_INPUT (it is a stick mode without sticks here).
-_MODE_FLAGS = {
-    FlightMode.POSCTL: mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
-    FlightMode.OFFBOARD: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
-    FlightMode.TAKEOFF: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
-    FlightMode.HOLD: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
-    FlightMode.RTL: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
-    FlightMode.LAND: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
-}
+# ---- the encoders: the field math of gcs_bridge.mavlink.fields, as pymavlink messages ----
 
 
 def base_mode(snap: Snapshot) -> int:
-    flags = (
-        mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
-        | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
-        | _MODE_FLAGS.get(snap.mode, 0)
-    )
-    if snap.armed:
-        flags |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-    return flags
+    return fields.base_mode(snap, SCALAR_FIELDS)
 
 
-def encode_heartbeat(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_heartbeat_message:
-    return mavlink2.MAVLink_heartbeat_message(
-        type=mavlink2.MAV_TYPE_QUADROTOR,
-        autopilot=mavlink2.MAV_AUTOPILOT_PX4,
-        base_mode=base_mode(snap),
-        custom_mode=snap.mode.px4_custom_mode,
-        system_status=mavlink2.MAV_STATE_ACTIVE if snap.armed else mavlink2.MAV_STATE_STANDBY,
-        mavlink_version=3,
-    )
+def _encoder(name: str) -> Callable[[Snapshot, TelemetryContext], mavlink2.MAVLink_message]:
+    message_class, field_values = fields.MESSAGE_CLASSES[name], fields.FIELDS[name]
+
+    def encode_stream(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_message:
+        return message_class(*field_values(snap, ctx, SCALAR_FIELDS))
+
+    encode_stream.__name__ = encode_stream.__qualname__ = f"encode_{name.lower()}"
+    encode_stream.__doc__ = f"{name} of one snapshot ({field_values.__module__}.{field_values.__name__})."
+    return encode_stream
 
 
-# ---- attitude and position ---------------------------------------------------
-
-
-def encode_attitude(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_attitude_message:
-    p, q, r = snap.omega_frd_radps
-    return mavlink2.MAVLink_attitude_message(
-        snap.time_boot_ms, snap.roll_rad, snap.pitch_rad, snap.yaw_rad, p, q, r
-    )
-
-
-def encode_attitude_quaternion(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_attitude_quaternion_message:
-    w, x, y, z = snap.q_wxyz
-    p, q, r = snap.omega_frd_radps
-    return mavlink2.MAVLink_attitude_quaternion_message(
-        snap.time_boot_ms, w, x, y, z, p, q, r, (0.0, 0.0, 0.0, 0.0)
-    )
-
-
-def encode_local_position_ned(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_local_position_ned_message:
-    x, y, z = snap.position_ned_m
-    vx, vy, vz = snap.velocity_ned_mps
-    return mavlink2.MAVLink_local_position_ned_message(snap.time_boot_ms, x, y, z, vx, vy, vz)
-
-
-def encode_global_position_int(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_global_position_int_message:
-    x, y, z = snap.position_ned_m
-    vx, vy, vz = snap.velocity_ned_mps
-    lat, lon = lat_lon_from_ned(ctx, x, y)
-    return mavlink2.MAVLink_global_position_int_message(
-        time_boot_ms=snap.time_boot_ms,
-        lat=_e7(lat),
-        lon=_e7(lon),
-        alt=_clamp_int((ctx.home_alt_m - z) * 1000.0, -(2**31), 2**31 - 1),
-        relative_alt=_clamp_int(-z * 1000.0, -(2**31), 2**31 - 1),
-        vx=_clamp_int(vx * 100.0, -32768, 32767),
-        vy=_clamp_int(vy * 100.0, -32768, 32767),
-        vz=_clamp_int(vz * 100.0, -32768, 32767),
-        hdg=_heading_cdeg(snap.yaw_rad),
-    )
-
-
-# A simulated receiver with a good 3D fix: fixed accuracy figures (PX4 SITL's
-# simulated GPS reports similar ones).
-GPS_SATELLITES = 10
-GPS_HDOP_X100 = 80
-GPS_H_ACC_MM = 500
-GPS_V_ACC_MM = 800
-GPS_VEL_ACC_MMPS = 200
-
-
-def encode_gps_raw_int(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_gps_raw_int_message:
-    x, y, z = snap.position_ned_m
-    vx, vy, _ = snap.velocity_ned_mps
-    lat, lon = lat_lon_from_ned(ctx, x, y)
-    alt_mm = _clamp_int((ctx.home_alt_m - z) * 1000.0, -(2**31), 2**31 - 1)
-    ground_speed = math.hypot(vx, vy)
-    cog = _heading_cdeg(math.atan2(vy, vx)) if ground_speed > 0.05 else UINT16_MAX
-    return mavlink2.MAVLink_gps_raw_int_message(
-        time_usec=snap.time_usec,
-        fix_type=mavlink2.GPS_FIX_TYPE_3D_FIX,
-        lat=_e7(lat),
-        lon=_e7(lon),
-        alt=alt_mm,
-        eph=GPS_HDOP_X100,
-        epv=GPS_HDOP_X100,
-        vel=_clamp_int(ground_speed * 100.0, 0, UINT16_MAX - 1),
-        cog=cog,
-        satellites_visible=GPS_SATELLITES,
-        alt_ellipsoid=alt_mm,   # no geoid model: ellipsoid height = AMSL
-        h_acc=GPS_H_ACC_MM,
-        v_acc=GPS_V_ACC_MM,
-        vel_acc=GPS_VEL_ACC_MMPS,
-        hdg_acc=0,
-        yaw=0,                  # 0 = no GPS heading
-    )
-
-
-def encode_home_position(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_home_position_message:
-    """Home is the local NED origin, on the ground."""
-    return mavlink2.MAVLink_home_position_message(
-        latitude=_e7(ctx.home_lat_deg),
-        longitude=_e7(ctx.home_lon_deg),
-        altitude=_clamp_int(ctx.home_alt_m * 1000.0, -(2**31), 2**31 - 1),
-        x=0.0, y=0.0, z=0.0,
-        q=(1.0, 0.0, 0.0, 0.0),
-        approach_x=0.0, approach_y=0.0, approach_z=0.0,
-        time_usec=snap.time_usec,
-    )
-
-
-def encode_vfr_hud(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_vfr_hud_message:
-    """No airspeed sensor and no wind estimate: airspeed is reported as ground speed."""
-    vx, vy, vz = snap.velocity_ned_mps
-    ground_speed = math.hypot(vx, vy)
-    throttle = sum(snap.motor_output) / 4.0 if snap.armed else 0.0
-    return mavlink2.MAVLink_vfr_hud_message(
-        airspeed=ground_speed,
-        groundspeed=ground_speed,
-        heading=int(round(math.degrees(snap.yaw_rad))) % 360,
-        throttle=_clamp_int(throttle * 100.0, 0, 100),
-        alt=ctx.home_alt_m + snap.altitude_m,
-        climb=-vz,
-    )
-
-
-# ---- health, power, state ----------------------------------------------------
-
-# What the simulated aircraft has, all present, enabled and healthy. MAVSDK's
-# health flags read GYRO/ACCEL/MAG (calibration ok), GPS (local and global
-# position ok) and PREARM_CHECK (armable); QGroundControl shows the rest.
-SENSORS_PRESENT = (
-    mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO
-    | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-    | mavlink2.MAV_SYS_STATUS_SENSOR_GPS
-    | mavlink2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-    | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | mavlink2.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-    | mavlink2.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-    | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-    | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | mavlink2.MAV_SYS_STATUS_AHRS
-    | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
-    | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
-)
-
-
-def encode_sys_status(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_sys_status_message:
-    b = snap.battery
-    return mavlink2.MAVLink_sys_status_message(
-        onboard_control_sensors_present=SENSORS_PRESENT,
-        onboard_control_sensors_enabled=SENSORS_PRESENT,
-        onboard_control_sensors_health=SENSORS_PRESENT,
-        load=0,
-        voltage_battery=_clamp_int(b.voltage_v * 1000.0, 0, UINT16_MAX - 1),
-        current_battery=_clamp_int(b.current_a * 100.0, -1, INT16_MAX),
-        battery_remaining=_clamp_int(b.remaining * 100.0, 0, 100),
-        drop_rate_comm=ctx.comm.drop_rate_comm,
-        errors_comm=ctx.comm.errors_comm,
-        errors_count1=0, errors_count2=0, errors_count3=0, errors_count4=0,
-    )
-
-
-def encode_battery_status(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_battery_status_message:
-    """Pack voltage in cell 0, the others UINT16_MAX (MAVLink's rule when cells
-    are not measured individually)."""
-    b = snap.battery
-    voltages = [_clamp_int(b.voltage_v * 1000.0, 0, UINT16_MAX - 1)] + [UINT16_MAX] * 9
-    return mavlink2.MAVLink_battery_status_message(
-        id=0,
-        battery_function=mavlink2.MAV_BATTERY_FUNCTION_ALL,
-        type=mavlink2.MAV_BATTERY_TYPE_LIPO,
-        temperature=INT16_MAX,          # not measured
-        voltages=voltages,
-        current_battery=_clamp_int(b.current_a * 100.0, -1, INT16_MAX),
-        current_consumed=_clamp_int(b.consumed_mah, 0, 2**31 - 1),
-        energy_consumed=-1,
-        battery_remaining=_clamp_int(b.remaining * 100.0, 0, 100),
-        time_remaining=0,
-        charge_state=mavlink2.MAV_BATTERY_CHARGE_STATE_OK,
-    )
-
-
-def encode_extended_sys_state(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_extended_sys_state_message:
-    return mavlink2.MAVLink_extended_sys_state_message(
-        vtol_state=mavlink2.MAV_VTOL_STATE_UNDEFINED,   # not a VTOL
-        landed_state=int(snap.landed_state),
-    )
-
-
-def _pwm(output: float) -> int:
-    return _clamp_int(1000.0 + 1000.0 * output, 1000, 2000)
-
-
-def encode_servo_output_raw(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_servo_output_raw_message:
-    """servo1..4 = motors 1 front, 2 right, 3 rear, 4 left, as 1000 + 1000 * output (us)."""
-    m1, m2, m3, m4 = (_pwm(o) for o in snap.motor_output)
-    return mavlink2.MAVLink_servo_output_raw_message(
-        time_usec=snap.time_usec & 0xFFFFFFFF,   # uint32 in this message: wraps after ~71 min
-        port=0,
-        servo1_raw=m1, servo2_raw=m2, servo3_raw=m3, servo4_raw=m4,
-        servo5_raw=0, servo6_raw=0, servo7_raw=0, servo8_raw=0,
-    )
-
-
-def encode_actuator_output_status(snap: Snapshot, ctx: TelemetryContext) -> mavlink2.MAVLink_actuator_output_status_message:
-    """Motor outputs 0..1 in actuator[0..3] (same order as SERVO_OUTPUT_RAW)."""
-    actuator = list(snap.motor_output) + [0.0] * 28
-    return mavlink2.MAVLink_actuator_output_status_message(snap.time_usec, 0b1111, actuator)
+encode_heartbeat = _encoder("HEARTBEAT")
+encode_sys_status = _encoder("SYS_STATUS")
+encode_attitude = _encoder("ATTITUDE")
+encode_attitude_quaternion = _encoder("ATTITUDE_QUATERNION")
+encode_local_position_ned = _encoder("LOCAL_POSITION_NED")
+encode_global_position_int = _encoder("GLOBAL_POSITION_INT")
+encode_gps_raw_int = _encoder("GPS_RAW_INT")
+encode_battery_status = _encoder("BATTERY_STATUS")
+encode_extended_sys_state = _encoder("EXTENDED_SYS_STATE")
+encode_home_position = _encoder("HOME_POSITION")
+encode_vfr_hud = _encoder("VFR_HUD")
+encode_servo_output_raw = _encoder("SERVO_OUTPUT_RAW")
+encode_actuator_output_status = _encoder("ACTUATOR_OUTPUT_STATUS")
 
 
 Encoder = Callable[[Snapshot, TelemetryContext], "mavlink2.MAVLink_message"]
@@ -580,3 +373,4 @@ class StreamScheduler:
         if out:
             self._deadline_stale = True
         return out
+
