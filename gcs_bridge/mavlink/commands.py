@@ -75,7 +75,14 @@ _GLOBAL_RELATIVE_FRAMES = {mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink2.MAV_
 class LinkStreams(Protocol):
     """What a command needs from the link it arrived on."""
 
-    streams: StreamScheduler
+    @property
+    def streams(self) -> StreamScheduler:
+        """The link's stream schedule, to read."""
+        ...
+
+    def set_interval(self, name_or_msgid: str | int, hz: float, now_s: float) -> bool:
+        """Change one stream's rate on this link only (StreamScheduler.set_interval)."""
+        ...
 
     def encode_now(self, name: str) -> mavlink2.MAVLink_message:
         """The named stream message from the current snapshot, with this link's context."""
@@ -291,7 +298,7 @@ class CommandService:
             hz = 0.0
         else:
             hz = 1e6 / interval_us
-        if not link.streams.set_interval(msgid, hz, now_s):
+        if not link.set_interval(msgid, hz, now_s):
             return [], CommandResult(Result.UNSUPPORTED)
         return [], CommandResult(Result.ACCEPTED)
 

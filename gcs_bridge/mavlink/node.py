@@ -10,7 +10,11 @@ delivers whatever comes back according to ``Outgoing.to``:
 
 Each link has its own :class:`StreamScheduler` (PX4's per-instance rates:
 "normal" for a ground station link, "onboard" for the API link), so
-SET_MESSAGE_INTERVAL on one link leaves the others alone.
+SET_MESSAGE_INTERVAL on one link leaves the others alone. In a swarm worker a
+link may instead follow a :class:`~gcs_bridge.mavlink.telemetry.SharedSchedule`
+that many vehicles share: its streams are then sent by the swarm's batch
+encoder, not by ``on_timer``, until a client changes one of its rates and the
+link continues on a copy of its own.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from gcs_bridge.mavlink.mission import MissionService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.params import ParamService
-from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, StreamScheduler, TelemetryContext
+from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, SharedSchedule, StreamScheduler, TelemetryContext
 from vehicle.interface import Event, Snapshot
 
 
@@ -59,12 +63,44 @@ class NodeCounters:
 
 
 class LinkState:
-    """Per-link state the services see through commands.LinkStreams."""
+    """Per-link state the services see through commands.LinkStreams: the link's
+    own stream scheduler, or (``shared``) a schedule it shares with other vehicles."""
 
-    def __init__(self, node: MavlinkNode, name: str, rates_hz: Mapping[str, float]) -> None:
+    __slots__ = ("_node", "name", "_own", "shared")
+
+    def __init__(self, node: MavlinkNode, name: str, rates_hz: Mapping[str, float],
+                 shared: SharedSchedule | None = None) -> None:
         self._node = node
         self.name = name
-        self.streams = StreamScheduler(rates_hz)
+        self._own: StreamScheduler | None = StreamScheduler(rates_hz) if shared is None else None
+        self.shared = shared
+
+    @property
+    def streams(self) -> StreamScheduler:
+        """The scheduler this link follows (read it; change rates with set_interval)."""
+        own = self._own
+        return own if own is not None else self.shared.streams   # type: ignore[union-attr]
+
+    def set_interval(self, name_or_msgid: str | int, hz: float, now_s: float = 0.0) -> bool:
+        """StreamScheduler.set_interval for this link alone: a link on a shared
+        schedule first leaves it (if the change is valid)."""
+        if self._own is not None:
+            return self._own.set_interval(name_or_msgid, hz, now_s)
+        assert self.shared is not None
+        if not self.shared.streams.copy().set_interval(name_or_msgid, hz, now_s):
+            return False                     # refused: nothing changes, the link stays shared
+        self._own, self.shared = self.shared.leave(), None
+        return self._own.set_interval(name_or_msgid, hz, now_s)
+
+    def cap_rates(self, max_hz: float, now_s: float = 0.0) -> None:
+        """StreamScheduler.cap_rates for this link alone (a shared schedule already
+        under this cap stays shared)."""
+        if self._own is None:
+            assert self.shared is not None
+            if self.shared.streams.max_rate_hz == max_hz:
+                return
+            self._own, self.shared = self.shared.leave(), None
+        self._own.cap_rates(max_hz, now_s)
 
     def encode_now(self, name: str) -> mavlink2.MAVLink_message:
         node = self._node
@@ -88,16 +124,21 @@ class MavlinkNode:
         param_burst: int = 5,
         param_period_s: float = 0.002,
         messages: MessageCache | None = None,
+        shared: Mapping[str, SharedSchedule] | None = None,
     ) -> None:
         """``messages``: a cache shared with the vehicle's other senders (the zenoh
-        mirror), built on this same ``ctx``; by default the node has its own."""
+        mirror), built on this same ``ctx``; by default the node has its own.
+        ``shared``: per link name, a schedule shared with other vehicles (whose
+        streams someone else sends; see the module docstring)."""
         if messages is not None and messages.ctx != ctx:
             raise ValueError("the shared MessageCache must be built on the node's TelemetryContext")
         self.vehicle = vehicle
         self.ctx = ctx
         self.messages = MessageCache(ctx) if messages is None else messages
         self.texts = StatusTextEncoder()
-        self.links: dict[str, LinkState] = {name: LinkState(self, name, rates) for name, rates in links.items()}
+        shared = shared or {}
+        self.links: dict[str, LinkState] = {name: LinkState(self, name, rates, shared.get(name))
+                                            for name, rates in links.items()}
         self.commands = CommandService(vehicle, ctx, self.texts)
         self.params = ParamService(vehicle, ctx, self.texts, burst=param_burst, period_s=param_period_s)
         self.offboard = OffboardService(vehicle, ctx, self.texts)
@@ -108,7 +149,7 @@ class MavlinkNode:
     def cap_stream_rates(self, max_hz: float, now_s: float = 0.0) -> None:
         """Cap every stream of every link at ``max_hz`` (StreamScheduler.cap_rates)."""
         for link in self.links.values():
-            link.streams.cap_rates(max_hz, now_s)
+            link.cap_rates(max_hz, now_s)
 
     # ---- link health, as SYS_STATUS reports it ------------------------------
 
@@ -157,15 +198,20 @@ class MavlinkNode:
     # ---- timers ---------------------------------------------------------------
 
     def deadline(self) -> float | None:
-        times = [link.streams.deadline() for link in self.links.values()]
+        """The next instant this node's on_timer has work (streams on a shared
+        schedule are not this node's to send)."""
+        times = [link.streams.deadline() for link in self.links.values() if link.shared is None]
         times += [self.params.deadline(), self.offboard.deadline()]
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
-        """Everything due at now_s; all streams from the one snapshot."""
+        """Everything due at now_s; all streams from the one snapshot (those of
+        links on a shared schedule excepted)."""
         out: list[Outgoing] = []
         comm: CommStats | None = None
         for link in self.links.values():
+            if link.shared is not None:
+                continue
             due = link.streams.due(now_s)
             if due:
                 if comm is None:

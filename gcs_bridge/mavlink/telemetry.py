@@ -286,6 +286,18 @@ class StreamScheduler:
             self._rates[name] = hz
             self._next_slot[name] = 0
 
+    def copy(self) -> StreamScheduler:
+        """An independent scheduler in this one's state (rates, defaults, cap, next slots)."""
+        twin = StreamScheduler.__new__(StreamScheduler)
+        twin._available = self._available
+        twin._max_rate_hz = self._max_rate_hz
+        twin._defaults = dict(self._defaults)
+        twin._rates = dict(self._rates)
+        twin._next_slot = dict(self._next_slot)
+        twin._deadline = self._deadline
+        twin._deadline_stale = self._deadline_stale
+        return twin
+
     def _name(self, name_or_msgid: str | int) -> str | None:
         if isinstance(name_or_msgid, int):
             name = NAME_BY_MSGID.get(name_or_msgid)
@@ -374,3 +386,30 @@ class StreamScheduler:
             self._deadline_stale = True
         return out
 
+
+class SharedSchedule:
+    """One link's stream schedule, shared by every vehicle of a swarm worker that
+    kept that link's rates.
+
+    A swarm's vehicles are built with the same rates at the same instant, so
+    their schedulers would agree slot for slot; one scheduler then says what is
+    due for all of them, and the swarm's batch encoder sends it for all of them
+    at once (:mod:`gcs_bridge.mavlink.fleet_streams`). A vehicle that changes a
+    rate of this link (SET_MESSAGE_INTERVAL) leaves: it continues on a copy of
+    this scheduler (so its other streams keep their slots) and ``version``
+    counts the change, for whoever keeps the list of members.
+    """
+
+    __slots__ = ("link", "streams", "version")
+
+    def __init__(self, link: str, rates_hz: Mapping[str, float], *, rate_cap_hz: float | None = None) -> None:
+        self.link = link
+        self.streams = StreamScheduler(rates_hz)
+        if rate_cap_hz is not None:
+            self.streams.cap_rates(rate_cap_hz)
+        self.version = 0
+
+    def leave(self) -> StreamScheduler:
+        """A member leaves: its own scheduler from now on, a copy of the shared state."""
+        self.version += 1
+        return self.streams.copy()
