@@ -34,7 +34,11 @@ many endpoints (``mavquad run`` is the swarm of one): one selector waits on
 every socket in ``poll`` and feeds what arrives, with the simulated time, to
 the endpoint it belongs to; ``on_timer`` runs the endpoints whose timers are
 due (a heap of their deadlines, so a swarm of hundreds costs the same to ask as
-one) and sends their streams and events.
+one) and sends their streams and events. For the vehicles of one fleet (a
+swarm worker) the streams of every link they all keep at its default rates are
+sent by a :class:`~gcs_bridge.mavlink.fleet_streams.FleetStreams` instead,
+encoded for all of them at once; their endpoints then wake only for their own
+timers.
 """
 
 from __future__ import annotations
@@ -53,12 +57,21 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink import layout
+from gcs_bridge.mavlink.batch import FRAME_OVERHEAD
+from gcs_bridge.mavlink.fleet_streams import FleetStreams
 from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
 from gcs_bridge.mavlink.routing import drop_foreign_frames
-from gcs_bridge.mavlink.telemetry import DEFAULT_HOME, GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache, TelemetryContext
+from gcs_bridge.mavlink.telemetry import (
+    DEFAULT_HOME,
+    GCS_RATES_HZ,
+    ONBOARD_RATES_HZ,
+    MessageCache,
+    SharedSchedule,
+    TelemetryContext,
+)
 from gcs_bridge.mavlink.tlog import TlogWriter
 
 LOOPBACK = "127.0.0.1"
@@ -300,6 +313,40 @@ class UdpLink:
             else:
                 held.append(frames)
 
+    def send_built(self, frames: bytes, count: int) -> bool:
+        """Send ``count`` unsigned MAVLink 2 frames built elsewhere with this link's
+        next sequence numbers and ids (the swarm's batch encoder reads
+        ``framer.seq``) to every destination: they take those sequence numbers
+        and are counted and logged like the link's own frames. They leave at
+        once, unless frames of this instant are queued already: then they join
+        them, and the result is True (flush the link)."""
+        if self.destination is None and not self.peers:
+            return False                # as queue(): nobody to send to, nothing framed
+        framer = self.framer
+        framer.seq = (framer.seq + count) & 0xFF
+        self.counters.frames_out += count
+        if self._tlog is None and len(frames) <= MAX_BUNDLE_BYTES:
+            if self._pending:
+                self.queue_frames(frames)
+                return True
+            sock, counters = self._sock, self.counters
+            for addr in (self.destination, *self.peers) if self.peers else (self.destination,):
+                if addr is None:
+                    continue
+                try:
+                    sock.sendto(frames, addr)
+                    counters.datagrams_out += 1
+                except OSError:
+                    counters.send_errors += 1
+            return False
+        pieces = split_frames(frames)
+        if self._tlog is not None:
+            for piece in pieces:
+                self._tlog.write(piece, self._wall_clock())
+        for piece in pieces:
+            self.queue_frames(piece)
+        return True
+
     def flush(self) -> None:
         """Send what was queued: per address, as few datagrams as MAX_BUNDLE_BYTES allows."""
         if not self._pending:
@@ -327,6 +374,17 @@ class UdpLink:
 
     def close(self) -> None:
         self._sock.close()
+
+
+def split_frames(data: bytes) -> list[bytes]:
+    """Back-to-back unsigned MAVLink 2 frames -> each frame (by its length byte)."""
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        end = i + FRAME_OVERHEAD + data[i + 1]
+        out.append(data[i:end])
+        i = end
+    return out
 
 
 def bundles(pieces: list[bytes], limit: int = MAX_BUNDLE_BYTES) -> list[bytes]:
@@ -418,15 +476,18 @@ class VehicleEndpoint:
         tlog: TlogWriter | None = None,
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
+        shared: Mapping[str, SharedSchedule] | None = None,
     ) -> VehicleEndpoint:
         """Bind every planned link (closing those already open if one fails).
         ``messages``: share encoded messages with the zenoh mirror (see
-        MessageCache). ``rate_cap_hz``: no stream of any link faster than this."""
+        MessageCache). ``rate_cap_hz``: no stream of any link faster than this.
+        ``shared``: link name -> the swarm's schedule that link follows (its
+        streams are then the batch encoder's to send; see fleet_streams)."""
         links: list[UdpLink] = []
         try:
             for plan in plans:
                 links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog))
-            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages)
+            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared)
             if rate_cap_hz is not None:
                 node.cap_stream_rates(rate_cap_hz)
             return cls(vehicle, node, links, tlog=tlog)
@@ -440,21 +501,27 @@ class VehicleEndpoint:
     def deadline(self) -> float | None:
         return self.node.deadline()
 
-    def run_timers(self, now_s: float) -> None:
+    def run_timers(self, now_s: float, *, flush: bool = True) -> None:
         """The vehicle's events, then every stream and service timer due at now_s:
-        per link and address, one bundle."""
-        self._queue_events()
+        per link and address, one bundle (``flush`` False: queued only, for the
+        bridge to add the swarm's batch and flush)."""
+        self.queue_events()
         self._queue(self.node.on_timer(now_s, self.vehicle.snapshot()))
-        self.flush()
+        if flush:
+            self.flush()
 
     def send_events(self) -> None:
-        self._queue_events()
+        self.queue_events()
         self.flush()
 
-    def _queue_events(self) -> None:
+    def queue_events(self) -> bool:
+        """The vehicle's new events as STATUSTEXT, queued on every link (flush
+        sends them); whether there were any."""
         events, self._event_cursor = self.vehicle.events_since(self._event_cursor)
         if events:
             self._queue(self.node.events(events))
+            return True
+        return False
 
     def receive(self, link: UdpLink, now_s: float, max_datagrams: int) -> int:
         """Handle what one of this endpoint's links has (at most max_datagrams);
@@ -527,6 +594,29 @@ class SwarmMember:
         return cls(vehicle, ctx, tuple(default_link_plans(instance, bind_host=bind_host)), MessageCache(ctx))
 
 
+# From this many vehicles of one fleet, a swarm's streams are batch-encoded: below
+# it, numpy's per-call overhead costs more than per-vehicle encoding saves
+# (tools/bench_telemetry.py measures both).
+BATCH_MIN_VEHICLES = 16
+
+
+@dataclass(frozen=True, slots=True)
+class _PlannedSchedule:
+    schedule: SharedSchedule
+    rates: dict[str, float]
+
+
+def _shared_schedules(members: list[SwarmMember], rate_cap_hz: float | None) -> dict[str, _PlannedSchedule]:
+    """Per link name, one schedule for the members of one fleet, at the first
+    member's rates on it (members planned otherwise keep their own); {} unless
+    the members are one fleet's vehicles."""
+    fleets = {id(getattr(m.vehicle, "fleet", None)) for m in members}
+    if not members or len(fleets) != 1 or getattr(members[0].vehicle, "fleet", None) is None:
+        return {}
+    return {p.name: _PlannedSchedule(SharedSchedule(p.name, p.rates_hz, rate_cap_hz=rate_cap_hz), dict(p.rates_hz))
+            for p in members[0].plans}
+
+
 _UNKNOWN = object()   # an endpoint's deadline that must be asked again
 
 
@@ -538,10 +628,13 @@ class MavlinkBridge:
     vehicle itself; for a swarm, the batch that steps them all).
     """
 
-    def __init__(self, endpoints: Sequence[VehicleEndpoint]) -> None:
+    def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet_streams: FleetStreams | None = None) -> None:
+        """``fleet_streams``: the batch encoder of the endpoints' shared schedules
+        (open_swarm builds it for the vehicles of one fleet)."""
         if not endpoints:
             raise ValueError("a bridge needs at least one vehicle endpoint")
         self.endpoints = list(endpoints)
+        self.fleet_streams = fleet_streams
         self._selector = selectors.DefaultSelector()
         for i, endpoint in enumerate(self.endpoints):
             for link in endpoint.links.values():
@@ -571,18 +664,35 @@ class MavlinkBridge:
         return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz)])
 
     @classmethod
-    def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None) -> MavlinkBridge:
+    def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None,
+                   batch: bool | None = None) -> MavlinkBridge:
         """One bridge for many vehicles: raises the open-file limit as far as
         needed (and allowed), binds every link, and on any failure closes what
-        it opened and re-raises."""
+        it opened and re-raises.
+
+        When the vehicles are those of one fleet (``vehicle.fleet``, as
+        ``Fleet.vehicle(k)`` gives them), each link name whose rates they all
+        share gets one SharedSchedule and their streams are encoded for all of
+        them at once (:mod:`gcs_bridge.mavlink.fleet_streams`). ``batch``: force
+        that on or off; by default it is on from BATCH_MIN_VEHICLES vehicles."""
         members = list(members)
         ensure_open_file_limit(sum(len(m.plans) for m in members) + 1)   # + the selector's epoll fd
+        schedules = _shared_schedules(members, rate_cap_hz) if batch is not False else {}
+        if batch is None and len(members) < BATCH_MIN_VEHICLES:
+            schedules = {}
+        if batch and not schedules:
+            raise ValueError("batch encoding needs the vehicles of one fleet with a link of the same rates")
         endpoints: list[VehicleEndpoint] = []
         try:
             for m in members:
+                shared = {p.name: schedules[p.name].schedule for p in m.plans
+                          if p.name in schedules and dict(p.rates_hz) == schedules[p.name].rates}
                 endpoints.append(VehicleEndpoint.open(m.vehicle, m.ctx, m.plans, messages=m.messages,
-                                                      rate_cap_hz=rate_cap_hz))
-            return cls(endpoints)
+                                                      rate_cap_hz=rate_cap_hz, shared=shared))
+            streams = None
+            if schedules:
+                streams = FleetStreams(members[0].vehicle.fleet, endpoints, {n: s.schedule for n, s in schedules.items()})
+            return cls(endpoints, streams)
         except BaseException:
             for endpoint in endpoints:
                 endpoint.close()
@@ -619,7 +729,12 @@ class MavlinkBridge:
         heap, known = self._heap, self._known
         while heap and known[heap[0][1]] != heap[0][0]:
             heapq.heappop(heap)
-        return heap[0][0] if heap else None
+        first = heap[0][0] if heap else None
+        if self.fleet_streams is not None:
+            shared = self.fleet_streams.deadline()
+            if shared is not None and (first is None or shared < first):
+                return shared
+        return first
 
     def on_timer(self, sim) -> None:
         # (while the runtime catches up it polls every control step, so input
@@ -633,8 +748,16 @@ class MavlinkBridge:
             if known[i] == d:
                 known[i] = _UNKNOWN
                 due.append(i)
+        endpoints = self.endpoints
+        for i in due:                   # queued: the batch's frames of this instant join them
+            endpoints[i].run_timers(now, flush=False)
+        if self.fleet_streams is not None:
+            shared = self.fleet_streams.deadline()
+            if shared is not None and shared <= limit:
+                for link in self.fleet_streams.on_timer(now):
+                    link.flush()
         for i in due:
-            self.endpoints[i].run_timers(now)
+            endpoints[i].flush()
             self._refresh(i)
 
     def poll(self, sim, timeout_s: float) -> bool:
