@@ -7,6 +7,15 @@ place, so a script that talks to the API port gets its replies while MAVSDK on
 14540 keeps its stream. Outgoing frames leave from the bound port, so clients
 that reply to the source address reach us.
 
+Outgoing frames are bundled, as PX4's mavlink module does over UDP: what a
+link sends to one address at one instant (one timer run, one batch of
+replies) is held by ``queue`` and leaves on ``flush`` as one datagram of
+whole frames, up to :data:`MAX_BUNDLE_BYTES`, then the next. One ``sendto``
+per instant and address instead of one per frame; every receiver we know
+(pymavlink, MAVSDK, MAVProxy, QGroundControl) parses every frame of a
+datagram. Frames to one address keep their order (and so their sequence
+numbers) across datagrams; counters and the tlog still count frames.
+
 Incoming datagrams are parsed by a robust pymavlink parser kept per peer. A
 datagram carries whole frames: bytes left over at its end (a truncated frame)
 are counted and dropped, never carried into the next datagram. Bad CRCs, bad
@@ -25,7 +34,11 @@ many endpoints (``mavquad run`` is the swarm of one): one selector waits on
 every socket in ``poll`` and feeds what arrives, with the simulated time, to
 the endpoint it belongs to; ``on_timer`` runs the endpoints whose timers are
 due (a heap of their deadlines, so a swarm of hundreds costs the same to ask as
-one) and sends their streams and events.
+one) and sends their streams and events. For the vehicles of one fleet (a
+swarm worker) the streams of every link they all keep at its default rates are
+sent by a :class:`~gcs_bridge.mavlink.fleet_streams.FleetStreams` instead,
+encoded for all of them at once; their endpoints then wake only for their own
+timers.
 """
 
 from __future__ import annotations
@@ -44,11 +57,21 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink import layout
+from gcs_bridge.mavlink.batch import FRAME_OVERHEAD
+from gcs_bridge.mavlink.fleet_streams import FleetStreams
+from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
 from gcs_bridge.mavlink.routing import drop_foreign_frames
-from gcs_bridge.mavlink.telemetry import DEFAULT_HOME, GCS_RATES_HZ, ONBOARD_RATES_HZ, MessageCache, TelemetryContext
+from gcs_bridge.mavlink.telemetry import (
+    DEFAULT_HOME,
+    GCS_RATES_HZ,
+    ONBOARD_RATES_HZ,
+    MessageCache,
+    SharedSchedule,
+    TelemetryContext,
+)
 from gcs_bridge.mavlink.tlog import TlogWriter
 
 LOOPBACK = "127.0.0.1"
@@ -59,6 +82,10 @@ RESERVED_PORTS = frozenset(
 )
 
 MAX_DATAGRAM = 65535
+# Frames bundled into one outgoing datagram: under Ethernet's 1500-byte MTU with
+# IPv4/UDP headers and room for tunnels, so a bundle is never fragmented on the way.
+# A MAVLink 2 frame is at most 280 bytes, so any frame fits.
+MAX_BUNDLE_BYTES = 1400
 MAX_DATAGRAMS_PER_POLL = 256   # bound the input work of one poll (all sockets together) under a flood
 MAX_PEERS = 16                 # per link; least recently heard is dropped beyond this
 FD_HEADROOM = 64               # file descriptors a swarm process needs besides its sockets (zenoh, logs, epoll)
@@ -115,7 +142,7 @@ class LinkCounters:
     bad_in: int = 0          # bad frames, truncated tails, unknown messages
     foreign_in: int = 0      # frames for another system, dropped undecoded (routing, not an error)
     frames_out: int = 0
-    datagrams_out: int = 0
+    datagrams_out: int = 0   # sendto calls that succeeded (a bundle of frames each)
     send_errors: int = 0
     receive_errors: int = 0
 
@@ -145,12 +172,14 @@ class UdpLink:
         self._sock.setblocking(False)
         self.bound: Address = self._sock.getsockname()
         self.sysid = sysid
-        self._mav = mavlink2.MAVLink(None, sysid, compid)
+        self.framer = Framer(sysid, compid)      # frames and sequence numbers of everything this link sends
+        self._mav = mavlink2.MAVLink(None, sysid, compid)   # pymavlink's packer, for a link that signs
         self._parsers: dict[Address, mavlink2.MAVLink] = {}
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self._tlog = tlog
         self._wall_clock = wall_clock
         self.counters = LinkCounters()
+        self._pending: dict[Address, list[bytes]] = {}   # per address, the frames queued since the last flush
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -233,8 +262,15 @@ class UdpLink:
     # ---- send ----------------------------------------------------------------
 
     def pack(self, msg: mavlink2.MAVLink_message) -> bytes:
-        frame = msg.pack(self._mav)
-        self._mav.seq = (self._mav.seq + 1) % 256
+        """``msg`` as this link's next frame (framing.Framer; pymavlink's own
+        pack on a link that signs, with the same sequence numbers)."""
+        mav = self._mav
+        if mav.signing.sign_outgoing:
+            mav.seq = self.framer.seq
+            frame = msg.pack(mav)
+            self.framer.seq = (mav.seq + 1) & 0xFF
+        else:
+            frame = self.framer.frame(msg)
         self.counters.frames_out += 1
         if self._tlog is not None:
             self._tlog.write(frame, self._wall_clock())
@@ -245,21 +281,134 @@ class UdpLink:
         out.extend(self.peers)
         return out
 
-    def send(self, msg: mavlink2.MAVLink_message, to: list[Address] | None = None) -> None:
-        """Send to the given addresses, or to every destination of this link."""
-        targets = self.destinations() if to is None else to
-        if not targets:
+    def queue(self, msg: mavlink2.MAVLink_message, to: Address | None = None) -> None:
+        """Frame ``msg`` now (it takes the next sequence number) and hold it for
+        :meth:`flush`: for one address, or for every destination of this link.
+        With nobody to send to it is not framed (nor counted)."""
+        if to is None and self.destination is None and not self.peers:
             return
-        frame = self.pack(msg)
-        for addr in targets:
-            try:
-                self._sock.sendto(frame, addr)
-                self.counters.datagrams_out += 1
-            except OSError:   # full buffer, unreachable: a lost datagram, as on a radio link
-                self.counters.send_errors += 1
+        self.queue_frames(self.pack(msg), to)
+
+    def queue_frames(self, frames: bytes, to: Address | None = None) -> None:
+        """Hold frames already packed on this link (whole frames, at most
+        MAX_BUNDLE_BYTES together) for :meth:`flush`; they stay in one datagram."""
+        pending = self._pending
+        if to is not None:
+            held = pending.get(to)
+            if held is None:
+                pending[to] = [frames]
+            else:
+                held.append(frames)
+            return
+        if self.destination is not None:
+            held = pending.get(self.destination)
+            if held is None:
+                pending[self.destination] = [frames]
+            else:
+                held.append(frames)
+        for addr in self.peers:
+            held = pending.get(addr)
+            if held is None:
+                pending[addr] = [frames]
+            else:
+                held.append(frames)
+
+    def send_built(self, frames: bytes, count: int) -> bool:
+        """Send ``count`` unsigned MAVLink 2 frames built elsewhere with this link's
+        next sequence numbers and ids (the swarm's batch encoder reads
+        ``framer.seq``) to every destination: they take those sequence numbers
+        and are counted and logged like the link's own frames. They leave at
+        once, unless frames of this instant are queued already: then they join
+        them, and the result is True (flush the link)."""
+        if self.destination is None and not self.peers:
+            return False                # as queue(): nobody to send to, nothing framed
+        framer = self.framer
+        framer.seq = (framer.seq + count) & 0xFF
+        self.counters.frames_out += count
+        if self._tlog is None and len(frames) <= MAX_BUNDLE_BYTES:
+            if self._pending:
+                self.queue_frames(frames)
+                return True
+            sock, counters = self._sock, self.counters
+            for addr in (self.destination, *self.peers) if self.peers else (self.destination,):
+                if addr is None:
+                    continue
+                try:
+                    sock.sendto(frames, addr)
+                    counters.datagrams_out += 1
+                except OSError:
+                    counters.send_errors += 1
+            return False
+        pieces = split_frames(frames)
+        if self._tlog is not None:
+            for piece in pieces:
+                self._tlog.write(piece, self._wall_clock())
+        for piece in pieces:
+            self.queue_frames(piece)
+        return True
+
+    def flush(self) -> None:
+        """Send what was queued: per address, as few datagrams as MAX_BUNDLE_BYTES allows."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, {}
+        sock, counters = self._sock, self.counters
+        for addr, pieces in pending.items():
+            for datagram in bundles(pieces):
+                try:
+                    sock.sendto(datagram, addr)
+                    counters.datagrams_out += 1
+                except OSError:   # full buffer, unreachable: a lost datagram, as on a radio link
+                    counters.send_errors += 1
+
+    def send(self, msg: mavlink2.MAVLink_message, to: list[Address] | None = None) -> None:
+        """Send at once to the given addresses, or to every destination of this
+        link (with whatever was queued before)."""
+        if to is None:
+            self.queue(msg)
+        elif to:
+            frame = self.pack(msg)
+            for addr in to:
+                self.queue_frames(frame, addr)
+        self.flush()
 
     def close(self) -> None:
         self._sock.close()
+
+
+def split_frames(data: bytes) -> list[bytes]:
+    """Back-to-back unsigned MAVLink 2 frames -> each frame (by its length byte)."""
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        end = i + FRAME_OVERHEAD + data[i + 1]
+        out.append(data[i:end])
+        i = end
+    return out
+
+
+def bundles(pieces: list[bytes], limit: int = MAX_BUNDLE_BYTES) -> list[bytes]:
+    """Consecutive pieces (each whole frames) joined into datagrams of at most
+    ``limit`` bytes; a piece longer than ``limit`` travels alone. Order is kept."""
+    if len(pieces) == 1:
+        return pieces
+    total = 0
+    for piece in pieces:
+        total += len(piece)
+    if total <= limit:
+        return [b"".join(pieces)]
+    out: list[bytes] = []
+    group: list[bytes] = []
+    size = 0
+    for piece in pieces:
+        if group and size + len(piece) > limit:
+            out.append(b"".join(group))
+            group, size = [], 0
+        group.append(piece)
+        size += len(piece)
+    if group:
+        out.append(b"".join(group))
+    return out
 
 
 def ensure_open_file_limit(sockets: int) -> int:
@@ -327,15 +476,18 @@ class VehicleEndpoint:
         tlog: TlogWriter | None = None,
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
+        shared: Mapping[str, SharedSchedule] | None = None,
     ) -> VehicleEndpoint:
         """Bind every planned link (closing those already open if one fails).
         ``messages``: share encoded messages with the zenoh mirror (see
-        MessageCache). ``rate_cap_hz``: no stream of any link faster than this."""
+        MessageCache). ``rate_cap_hz``: no stream of any link faster than this.
+        ``shared``: link name -> the swarm's schedule that link follows (its
+        streams are then the batch encoder's to send; see fleet_streams)."""
         links: list[UdpLink] = []
         try:
             for plan in plans:
                 links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog))
-            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages)
+            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared)
             if rate_cap_hz is not None:
                 node.cap_stream_rates(rate_cap_hz)
             return cls(vehicle, node, links, tlog=tlog)
@@ -349,42 +501,65 @@ class VehicleEndpoint:
     def deadline(self) -> float | None:
         return self.node.deadline()
 
-    def run_timers(self, now_s: float) -> None:
-        """The vehicle's events, then every stream and service timer due at now_s."""
-        self.send_events()
-        self.deliver(self.node.on_timer(now_s, self.vehicle.snapshot()))
+    def run_timers(self, now_s: float, *, flush: bool = True) -> None:
+        """The vehicle's events, then every stream and service timer due at now_s:
+        per link and address, one bundle (``flush`` False: queued only, for the
+        bridge to add the swarm's batch and flush)."""
+        self.queue_events()
+        self._queue(self.node.on_timer(now_s, self.vehicle.snapshot()))
+        if flush:
+            self.flush()
 
     def send_events(self) -> None:
+        self.queue_events()
+        self.flush()
+
+    def queue_events(self) -> bool:
+        """The vehicle's new events as STATUSTEXT, queued on every link (flush
+        sends them); whether there were any."""
         events, self._event_cursor = self.vehicle.events_since(self._event_cursor)
         if events:
-            self.deliver(self.node.events(events))
+            self._queue(self.node.events(events))
+            return True
+        return False
 
     def receive(self, link: UdpLink, now_s: float, max_datagrams: int) -> int:
         """Handle what one of this endpoint's links has (at most max_datagrams);
-        returns how many datagrams that took from the socket."""
+        returns how many datagrams that took from the socket. The replies to
+        all of it leave together, after it."""
         c = link.counters
         before = c.datagrams_in + c.receive_errors
         messages, bad = link.receive(max_datagrams)
         if bad:
             self.node.note_bad_frames(bad)
         for addr, msg in messages:
-            self.deliver(self.node.handle(msg, now_s, Peer(link.name, addr)))
+            self._queue(self.node.handle(msg, now_s, Peer(link.name, addr)))
+        self.flush()
         return c.datagrams_in + c.receive_errors - before
 
     def deliver(self, outgoing: list[Outgoing]) -> None:
+        """Send ``outgoing`` now (each to whom its ``to`` says)."""
+        self._queue(outgoing)
+        self.flush()
+
+    def _queue(self, outgoing: list[Outgoing]) -> None:
         for item in outgoing:
             to = item.to
             if isinstance(to, Peer):
                 link = self.links.get(to.link)
                 if link is not None:
-                    link.send(item.message, [to.address])
+                    link.queue(item.message, to.address)
             elif isinstance(to, OnLink):
                 link = self.links.get(to.link)
                 if link is not None:
-                    link.send(item.message)
+                    link.queue(item.message)
             else:
                 for link in self.links.values():
-                    link.send(item.message)
+                    link.queue(item.message)
+
+    def flush(self) -> None:
+        for link in self.links.values():
+            link.flush()
 
     def close(self) -> None:
         for link in self.links.values():
@@ -419,6 +594,29 @@ class SwarmMember:
         return cls(vehicle, ctx, tuple(default_link_plans(instance, bind_host=bind_host)), MessageCache(ctx))
 
 
+# From this many vehicles of one fleet, a swarm's streams are batch-encoded: below
+# it, numpy's per-call overhead costs more than per-vehicle encoding saves
+# (tools/bench_telemetry.py measures both).
+BATCH_MIN_VEHICLES = 16
+
+
+@dataclass(frozen=True, slots=True)
+class _PlannedSchedule:
+    schedule: SharedSchedule
+    rates: dict[str, float]
+
+
+def _shared_schedules(members: list[SwarmMember], rate_cap_hz: float | None) -> dict[str, _PlannedSchedule]:
+    """Per link name, one schedule for the members of one fleet, at the first
+    member's rates on it (members planned otherwise keep their own); {} unless
+    the members are one fleet's vehicles."""
+    fleets = {id(getattr(m.vehicle, "fleet", None)) for m in members}
+    if not members or len(fleets) != 1 or getattr(members[0].vehicle, "fleet", None) is None:
+        return {}
+    return {p.name: _PlannedSchedule(SharedSchedule(p.name, p.rates_hz, rate_cap_hz=rate_cap_hz), dict(p.rates_hz))
+            for p in members[0].plans}
+
+
 _UNKNOWN = object()   # an endpoint's deadline that must be asked again
 
 
@@ -430,10 +628,13 @@ class MavlinkBridge:
     vehicle itself; for a swarm, the batch that steps them all).
     """
 
-    def __init__(self, endpoints: Sequence[VehicleEndpoint]) -> None:
+    def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet_streams: FleetStreams | None = None) -> None:
+        """``fleet_streams``: the batch encoder of the endpoints' shared schedules
+        (open_swarm builds it for the vehicles of one fleet)."""
         if not endpoints:
             raise ValueError("a bridge needs at least one vehicle endpoint")
         self.endpoints = list(endpoints)
+        self.fleet_streams = fleet_streams
         self._selector = selectors.DefaultSelector()
         for i, endpoint in enumerate(self.endpoints):
             for link in endpoint.links.values():
@@ -463,18 +664,35 @@ class MavlinkBridge:
         return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz)])
 
     @classmethod
-    def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None) -> MavlinkBridge:
+    def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None,
+                   batch: bool | None = None) -> MavlinkBridge:
         """One bridge for many vehicles: raises the open-file limit as far as
         needed (and allowed), binds every link, and on any failure closes what
-        it opened and re-raises."""
+        it opened and re-raises.
+
+        When the vehicles are those of one fleet (``vehicle.fleet``, as
+        ``Fleet.vehicle(k)`` gives them), each link name whose rates they all
+        share gets one SharedSchedule and their streams are encoded for all of
+        them at once (:mod:`gcs_bridge.mavlink.fleet_streams`). ``batch``: force
+        that on or off; by default it is on from BATCH_MIN_VEHICLES vehicles."""
         members = list(members)
         ensure_open_file_limit(sum(len(m.plans) for m in members) + 1)   # + the selector's epoll fd
+        schedules = _shared_schedules(members, rate_cap_hz) if batch is not False else {}
+        if batch is None and len(members) < BATCH_MIN_VEHICLES:
+            schedules = {}
+        if batch and not schedules:
+            raise ValueError("batch encoding needs the vehicles of one fleet with a link of the same rates")
         endpoints: list[VehicleEndpoint] = []
         try:
             for m in members:
+                shared = {p.name: schedules[p.name].schedule for p in m.plans
+                          if p.name in schedules and dict(p.rates_hz) == schedules[p.name].rates}
                 endpoints.append(VehicleEndpoint.open(m.vehicle, m.ctx, m.plans, messages=m.messages,
-                                                      rate_cap_hz=rate_cap_hz))
-            return cls(endpoints)
+                                                      rate_cap_hz=rate_cap_hz, shared=shared))
+            streams = None
+            if schedules:
+                streams = FleetStreams(members[0].vehicle.fleet, endpoints, {n: s.schedule for n, s in schedules.items()})
+            return cls(endpoints, streams)
         except BaseException:
             for endpoint in endpoints:
                 endpoint.close()
@@ -511,7 +729,12 @@ class MavlinkBridge:
         heap, known = self._heap, self._known
         while heap and known[heap[0][1]] != heap[0][0]:
             heapq.heappop(heap)
-        return heap[0][0] if heap else None
+        first = heap[0][0] if heap else None
+        if self.fleet_streams is not None:
+            shared = self.fleet_streams.deadline()
+            if shared is not None and (first is None or shared < first):
+                return shared
+        return first
 
     def on_timer(self, sim) -> None:
         # (while the runtime catches up it polls every control step, so input
@@ -525,8 +748,16 @@ class MavlinkBridge:
             if known[i] == d:
                 known[i] = _UNKNOWN
                 due.append(i)
+        endpoints = self.endpoints
+        for i in due:                   # queued: the batch's frames of this instant join them
+            endpoints[i].run_timers(now, flush=False)
+        if self.fleet_streams is not None:
+            shared = self.fleet_streams.deadline()
+            if shared is not None and shared <= limit:
+                for link in self.fleet_streams.on_timer(now):
+                    link.flush()
         for i in due:
-            self.endpoints[i].run_timers(now)
+            endpoints[i].flush()
             self._refresh(i)
 
     def poll(self, sim, timeout_s: float) -> bool:
