@@ -98,6 +98,10 @@ class Fleet(SteppedTime):
             self._body_drag = bool(self.plant_params.body_drag)
             self._s_in = np.empty((PlantIndex.SIZE, n))
             self._s_out = np.empty((PlantIndex.SIZE, n))
+            # compile (or load from the cache) now, not in the first step of a real-time run
+            np.stack(self.state, out=self._s_in)
+            self._kernel(self._s_in, np.zeros((4, n)), np.zeros((3, n)), self._param_matrix, self._body_drag,
+                         self.dt_s, self._s_out)
         self.constants = stack([ControlConstants.from_airframe(af) for af in afs])
         motor = [af.motor_coefficients for af in afs]
         self._motor = tuple(np.array(c) if len(set(c)) > 1 else c[0] for c in zip(*motor))

@@ -65,6 +65,9 @@ class FullPlant:
             self._s_out = np.empty(PlantIndex.SIZE)
             self._u_for: PlantInputs | None = None
             self._u = np.empty(len(PlantInputs._fields))
+            self._s_in[:] = self.state          # compile (or load from the cache) now, not mid-run
+            self._kernel(self._s_in, np.zeros(len(PlantInputs._fields)), self._param_row, self.params.body_drag,
+                         dt_s, self._s_out)
 
     @classmethod
     def from_euler(cls, af: Airframe, *, position_ned=(0.0, 0.0, 0.0), velocity_ned=(0.0, 0.0, 0.0),
