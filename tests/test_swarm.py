@@ -36,12 +36,13 @@ def listen(port: int) -> mavutil.mavudp:
     return mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, dialect="common")
 
 
-def heartbeats_from(conn, sysids_wanted: int, wall_s: float = 20.0) -> dict[int, object]:
-    """HEARTBEATs by sysid until sysids_wanted distinct ones or wall_s."""
+def heartbeats_from(conn, sysids_wanted: set[int], wall_s: float = 20.0) -> dict[int, object]:
+    """HEARTBEATs by sysid until every wanted sysid was heard, or wall_s. (Other
+    vehicles on this machine may send to the same port: they are heard too.)"""
     seen: dict[int, object] = {}
     end = time.monotonic() + wall_s
     for _ in range(MAX_MESSAGES):
-        if len(seen) >= sysids_wanted or time.monotonic() > end:
+        if sysids_wanted <= set(seen) or time.monotonic() > end:
             break
         m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
         if m is not None:
@@ -71,9 +72,10 @@ def test_two_hundred_vehicles_one_ground_station_three_fly(mavquad_swarm):
         vehicles = swarm.vehicles
         assert [v["instance"] for v in vehicles] == list(range(40, 240))
         assert {v["worker"] for v in vehicles} == {0, 1}
-        seen = heartbeats_from(gcs, 200)
-        assert set(seen) == {v["sysid"] for v in vehicles}, f"{len(seen)} of 200 sysids seen on 14550"
-        assert all(hb.autopilot == mavlink2.MAV_AUTOPILOT_PX4 for hb in seen.values())
+        ours = {v["sysid"] for v in vehicles}
+        seen = heartbeats_from(gcs, ours)
+        assert ours <= set(seen), f"{len(ours & set(seen))} of 200 sysids seen on 14550"
+        assert all(seen[s].autopilot == mavlink2.MAV_AUTOPILOT_PX4 for s in ours)
         # three vehicles, chosen from the manifest (both workers), fly north over their own API ports
         chosen = [vehicles[0], vehicles[117], vehicles[199]]
         clients = [Client(f"udpout:127.0.0.1:{v['api_port']}", v["sysid"]) for v in chosen]
@@ -104,7 +106,7 @@ def test_two_hundred_vehicles_one_ground_station_three_fly(mavquad_swarm):
             if len(still) >= 150 or time.monotonic() > end:
                 break
             m = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.5)
-            if m is not None and m.get_srcSystem() not in flying:
+            if m is not None and m.get_srcSystem() in ours - flying:
                 still[m.get_srcSystem()] = m.relative_alt
         assert len(still) >= 150 and all(alt == 0 for alt in still.values())
         for c in clients:
@@ -135,8 +137,8 @@ def test_networks_beyond_254_vehicles_and_mavsdk_flies_one(mavquad_swarm):
         assert av is not None and av.get_srcSystem() == 1
         # vehicle 0 (sysid 1 too, in network 0) has uid 0x6d71...0001; 254 has its own
         assert av.uid == TelemetryContext(sysid=1, instance=254).uid != TelemetryContext(sysid=1, instance=0).uid
-        seen = heartbeats_from(gcs1, 4)
-        assert set(seen) == {1, 2, 3, 4}
+        seen = heartbeats_from(gcs1, {1, 2, 3, 4})
+        assert {1, 2, 3, 4} <= set(seen)
         conn.close()
     finally:
         gcs1.close()
