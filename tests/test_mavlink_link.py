@@ -240,3 +240,51 @@ def test_an_endpoints_streams_at_one_instant_are_one_datagram_with_a_tlog_entry_
             break
         kinds.append(m.get_type())
     assert kinds == list(GCS_RATES_HZ) + list(ONBOARD_RATES_HZ)
+
+
+def test_frames_built_elsewhere_take_the_links_sequence_counters_and_bundles(tmp_path):
+    """What the swarm's batch encoder hands a link: frames numbered from framer.seq."""
+    from pymavlink import mavutil
+
+    from gcs_bridge.mavlink.framing import Framer
+    from gcs_bridge.mavlink.link import MAX_BUNDLE_BYTES
+    from gcs_bridge.mavlink.tlog import TlogWriter
+
+    client = client_socket()
+    lk = UdpLink(LinkPlan("test", ("127.0.0.1", 0), client.getsockname()), sysid=4)
+    try:
+        def built(n: int) -> bytes:                     # n frames as the batch builds them: the next seqs
+            twin = Framer(4, 1, lk.framer.seq)
+            return b"".join(twin.frame(mavlink2.MAVLink_attitude_message(k, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6))
+                            for k in range(n))
+
+        assert lk.send_built(built(3), 3) is False       # nothing queued: it left at once
+        (data,) = datagrams(client, 1)
+        assert [m.get_seq() for m in decode_all(data)] == [0, 1, 2] and lk.framer.seq == 3
+        lk.queue(STREAM_SAMPLE[3])                        # a reply of this instant, queued first
+        assert lk.send_built(built(2), 2) is True        # joins it: flush
+        lk.flush()
+        (data,) = datagrams(client, 1)
+        assert [(m.get_type(), m.get_seq()) for m in decode_all(data)] == [
+            ("STATUSTEXT", 3), ("ATTITUDE", 4), ("ATTITUDE", 5)]
+        assert lk.send_built(built(60), 60) is True      # longer than a bundle: split between frames
+        lk.flush()
+        got = datagrams(client, 2)
+        assert len(got) >= 2 and all(len(d) <= MAX_BUNDLE_BYTES for d in got)
+        assert [m.get_seq() for d in got for m in decode_all(d)] == [(6 + k) % 256 for k in range(60)]
+        assert lk.counters.frames_out == 66 and lk.counters.datagrams_out == 2 + len(got)
+    finally:
+        lk.close()
+    logged = UdpLink(LinkPlan("log", ("127.0.0.1", 0), client.getsockname()), sysid=4,
+                     tlog=TlogWriter(tmp_path / "b.tlog"))
+    try:
+        assert logged.send_built(b"".join(Framer(4, 1, k).frame(STREAM_SAMPLE[0]) for k in range(3)), 3)
+        logged.flush()
+        (data,) = datagrams(client, 1)
+        assert len(decode_all(data)) == 3
+    finally:
+        logged.close()
+        logged._tlog.close()
+        client.close()
+    log = mavutil.mavlink_connection(str(tmp_path / "b.tlog"))
+    assert [log.recv_match().get_seq() for _ in range(3)] == [0, 1, 2] and log.recv_match() is None

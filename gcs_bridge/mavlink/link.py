@@ -320,23 +320,24 @@ class UdpLink:
         and are counted and logged like the link's own frames. They leave at
         once, unless frames of this instant are queued already: then they join
         them, and the result is True (flush the link)."""
-        if self.destination is None and not self.peers:
+        destination, peers = self.destination, self.peers
+        if destination is None and not peers:
             return False                # as queue(): nobody to send to, nothing framed
-        framer = self.framer
+        framer, counters = self.framer, self.counters
         framer.seq = (framer.seq + count) & 0xFF
-        self.counters.frames_out += count
+        counters.frames_out += count
         if self._tlog is None and len(frames) <= MAX_BUNDLE_BYTES:
             if self._pending:
                 self.queue_frames(frames)
                 return True
-            sock, counters = self._sock, self.counters
-            for addr in (self.destination, *self.peers) if self.peers else (self.destination,):
+            sendto = self._sock.sendto
+            for addr in (destination, *peers) if peers else (destination,):
                 if addr is None:
                     continue
                 try:
-                    sock.sendto(frames, addr)
+                    sendto(frames, addr)
                     counters.datagrams_out += 1
-                except OSError:
+                except OSError:         # full buffer, unreachable: a lost datagram, as on a radio link
                     counters.send_errors += 1
             return False
         pieces = split_frames(frames)
