@@ -13,8 +13,8 @@ Two sans-I/O pieces, no sockets and no clock:
   schedule never drifts however late the caller is, and SET_MESSAGE_INTERVAL
   semantics (-1 disable, 0 default rate).
 
-Message objects are returned unpacked: a link packs them with its own
-``MAVLink`` instance (sequence numbers, signing) when it sends them.
+Message objects are returned unpacked: a link frames them with its own
+sequence numbers when it sends them (:mod:`gcs_bridge.mavlink.framing`).
 
 Positions are projected around the home position (``TelemetryContext``) as
 PX4 projects them (:mod:`gcs_bridge.mavlink.geodesy`: azimuthal equidistant on
@@ -200,6 +200,11 @@ class MessageCache:
     one frozen object per step, and the cache holds it, so an identity is never
     reused. Everyone shares this cache's ``ctx``; ``comm`` is the caller's own,
     and what reads it (``PER_SENDER``) is never cached.
+
+    In a swarm worker the links on a shared schedule do not use the cache
+    (their streams are encoded for the whole fleet from its arrays, with the
+    same field math and bytes); the mirror then fills it alone, and only for
+    the vehicles someone follows.
     """
 
     __slots__ = ("ctx", "_snap", "_msgs")
