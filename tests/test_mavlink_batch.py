@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import random
-import socket
 from collections import Counter
 
 import numpy as np
@@ -39,8 +38,7 @@ from vehicle.params import ParameterStore
 from vehicle.runtime import Runtime
 
 from test_mavlink_framing import pymavlink_frames, random_message
-
-LOOPBACK = "127.0.0.1"
+from test_swarm_bridge import Clients, pack, udp
 
 
 def test_vectorized_frames_equal_pymavlink_for_every_message_class():
@@ -150,56 +148,9 @@ def test_concatenated_rows_give_each_vehicle_its_frames_in_order():
 # ---- a fleet on a real bridge, batch on and off ------------------------------------------------
 
 
-def udp(port: int = 0) -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-    s.bind((LOOPBACK, port))
-    s.setblocking(False)
-    return s
-
-
-_client = M.MAVLink(None, 255, 190)
-
-
 def command(sysid: int, cmd: int, *params: float) -> bytes:
     p = list(params) + [0.0] * (7 - len(params))
-    return M.MAVLink_command_long_message(sysid, 1, cmd, 0, *p).pack(_client)
-
-
-class Script:
-    """A Port that sends frames at given simulated times and drains sockets as
-    the run goes (every datagram kept, in order)."""
-
-    def __init__(self, sockets: dict[str, socket.socket], script) -> None:
-        self.sockets = sockets
-        self.script = sorted(script, key=lambda item: item[0])
-        self.next = 0
-        self.datagrams: dict[str, list[bytes]] = {name: [] for name in sockets}
-
-    def deadline(self):
-        return self.script[self.next][0] if self.next < len(self.script) else None
-
-    def on_timer(self, sim) -> None:
-        while self.next < len(self.script) and self.script[self.next][0] <= sim.time_s + 1e-12:
-            _, name, data, port = self.script[self.next]
-            self.sockets[name].sendto(data, (LOOPBACK, port))
-            self.next += 1
-
-    def poll(self, sim, timeout_s) -> bool:
-        self.drain()
-        return False
-
-    def drain(self) -> None:
-        for name, s in self.sockets.items():
-            for _ in range(100000):                  # bounded: far more than a run sends
-                try:
-                    self.datagrams[name].append(s.recv(65535))
-                except BlockingIOError:
-                    break
-
-    def close(self) -> None:
-        for s in self.sockets.values():
-            s.close()
+    return pack(M.MAVLink_command_long_message(sysid, 1, cmd, 0, *p))
 
 
 def fly(batch_on: bool, n: int = 20, base: int = 3100) -> tuple[dict[str, list[bytes]], MavlinkBridge]:
@@ -220,7 +171,7 @@ def fly(batch_on: bool, n: int = 20, base: int = 3100) -> tuple[dict[str, list[b
         (1.5, "script", command(where[0].sysid, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
          where[0].gcs_bind),
     ]
-    clients = Script(sockets, script)
+    clients = Clients(sockets, script)
     bridge = MavlinkBridge.open_swarm([SwarmMember.for_instance(fleet.vehicle(k), base + k) for k in range(n)],
                                       batch=batch_on)
     try:

@@ -55,7 +55,7 @@ class Lockstep:
 
 def udp(port: int = 0) -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     s.bind((LOOPBACK, port))
     s.setblocking(False)
     return s
@@ -64,13 +64,14 @@ def udp(port: int = 0) -> socket.socket:
 class Clients:
     """A Port playing the ground stations and scripts: named sockets, a script of
     (sim time, socket name, frame, destination port), and everything received,
-    as (source address, message) per socket."""
+    per socket: the datagrams as they came, and (source address, message) decoded."""
 
     def __init__(self, sockets: dict[str, socket.socket], script) -> None:
         self.sockets = sockets
         self.script = sorted(script, key=lambda item: item[0])
         self.next = 0
         self.received: dict[str, list[tuple[tuple[str, int], M.MAVLink_message]]] = defaultdict(list)
+        self.datagrams: dict[str, list[bytes]] = defaultdict(list)
         self._parser = M.MAVLink(None, 0, 0)
         self._parser.robust_parsing = True
 
@@ -89,11 +90,12 @@ class Clients:
 
     def drain(self) -> None:
         for name, s in self.sockets.items():
-            for _ in range(10000):                       # bounded: a socket holds far fewer
+            for _ in range(100000):                      # bounded: far more than a run sends
                 try:
                     data, source = s.recvfrom(65535)
                 except BlockingIOError:
                     break
+                self.datagrams[name].append(data)
                 for m in self._parser.parse_buffer(data) or []:
                     self.received[name].append((source, m))
 

@@ -43,6 +43,7 @@ from pathlib import Path
 import pytest
 
 from netns import two_hosts  # noqa: F401  (the fixture)
+from test_two_hosts import json_lines, python
 
 START_S = 30.0            # a router prints its ready line within this
 SWARM_START_S = 120.0     # a swarm on Ray prints its ready line within this
@@ -55,21 +56,6 @@ MAX_POLLS = 100_000
 MAX_SAMPLES = 1_000_000
 ATTITUDE_SAMPLES = 20
 CLIMB_MM = 2000           # relative_alt (mm) that shows the take-off on zenoh
-
-
-def python(*args: str) -> list[str]:
-    return [sys.executable, "-u", *args]
-
-
-def json_lines(text: str) -> list[dict]:
-    out = []
-    for line in text.splitlines():
-        if line.startswith("{"):
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                pass
-    return out
 
 
 def ray_cli() -> Path:
