@@ -19,7 +19,8 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from gcs_bridge.mavlink.layout import addressing
-from gcs_bridge.mavlink.link import MAX_DATAGRAMS_PER_POLL, MavlinkBridge, SwarmMember
+from gcs_bridge.mavlink.intake import FRAMES_PER_PERIOD, PER_PEER_FRAMES, PERIOD_S, DropReason
+from gcs_bridge.mavlink.link import MavlinkBridge, SwarmMember
 from vehicle.runtime import Runtime
 from vehicle.sim import Vehicle
 
@@ -210,8 +211,11 @@ def test_sysids_repeat_across_networks_but_uids_do_not(flown):
     assert by_instance[254] == SwarmMember.for_instance(None, 254).ctx.uid
 
 
-def test_one_poll_reads_a_bounded_share_of_every_socket():
+def test_one_poll_reads_every_socket_and_serves_a_bounded_share_of_each():
+    """The cheap stage reads everything that arrived; the costly one serves each
+    link FRAMES_PER_PERIOD frames a control period, the rest in later periods."""
     bridge, sim = open_swarm(range(2000, 2004))
+    bridge._wall = lambda: 0.0                               # the read bound in wall time never cuts in
     client = udp()
     try:
         links = [link for e in bridge.endpoints for link in e.links.values()]
@@ -219,13 +223,22 @@ def test_one_poll_reads_a_bounded_share_of_every_socket():
         for link in links:
             for _ in range(100):
                 client.sendto(hb, link.bound)
-        share = MAX_DATAGRAMS_PER_POLL // len(links)
         assert bridge.poll(sim, 0.0)
-        assert [link.counters.datagrams_in for link in links] == [share] * len(links)
-        for _ in range(10):                                      # bounded: 3 polls drain 8 x 100 at 32 each
-            if not bridge.poll(sim, 0.0):
-                break
         assert [link.counters.datagrams_in for link in links] == [100] * len(links)
+        # one peer may have PER_PEER_FRAMES waiting: the rest is shed and counted
+        assert [link.intake.drops[DropReason.SHED] for link in links] == [100 - PER_PEER_FRAMES] * len(links)
+        assert [link.counters.frames_in for link in links] == [FRAMES_PER_PERIOD] * len(links)
+        assert bridge.deadline() <= PERIOD_S                     # the backlog's next share is a timer
+        for _ in range(50):                                      # bounded: the next period serves the rest
+            if bridge.deadline() is None or bridge.deadline() > sim.time_s + 1.0:
+                break
+            while sim.time_s + 1e-12 < bridge.deadline():
+                sim.step()
+            bridge.on_timer(sim)
+            if all(link.counters.frames_in == PER_PEER_FRAMES for link in links):
+                break
+        assert [link.counters.frames_in for link in links] == [PER_PEER_FRAMES] * len(links)
+        assert not any(link.intake.has_waiting() for link in links)
     finally:
         client.close()
         bridge.close()

@@ -289,7 +289,8 @@ def sys_status(snap, ctx, ns) -> tuple:
         ns.clamp_int(b.remaining * 100.0, 0, 100),                    # battery_remaining
         ctx.comm.drop_rate_comm,
         ctx.comm.errors_comm,
-        0, 0, 0, 0,                                                   # errors_count1..4
+        ctx.comm.errors_count1, ctx.comm.errors_count2,               # bad CRC, shed by the input bound
+        ctx.comm.errors_count3, ctx.comm.errors_count4,               # kernel drops, rejected (telemetry.CommStats)
     )
 
 

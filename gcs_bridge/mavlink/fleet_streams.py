@@ -90,12 +90,20 @@ class CommColumns:
 
     errors_comm: np.ndarray
     drop_rate_comm: np.ndarray
+    errors_count1: np.ndarray | int = 0
+    errors_count2: np.ndarray | int = 0
+    errors_count3: np.ndarray | int = 0
+    errors_count4: np.ndarray | int = 0
 
     @classmethod
-    def from_counts(cls, errors: np.ndarray, received: np.ndarray) -> CommColumns:
-        total = errors + received
-        rate = np.where(total == 0, 0.0, np.rint(10000 * errors / np.maximum(total, 1)))
-        return cls(np.minimum(errors, 0xFFFF), np.minimum(rate, 10000))
+    def from_counts(cls, errors: np.ndarray, received: np.ndarray, dropped: np.ndarray | None = None,
+                    counts: np.ndarray | None = None) -> CommColumns:
+        """``counts``: errors_count1..4, shape (n, 4)."""
+        dropped = errors if dropped is None else dropped
+        total = dropped + received
+        rate = np.where(total == 0, 0.0, np.rint(10000 * dropped / np.maximum(total, 1)))
+        c = np.zeros((len(errors), 4), np.int64) if counts is None else np.minimum(counts, 0xFFFF)
+        return cls(np.minimum(errors, 0xFFFF), np.minimum(rate, 10000), c[:, 0], c[:, 1], c[:, 2], c[:, 3])
 
 
 class FleetColumns:
@@ -299,9 +307,12 @@ class FleetStreams:
     def _comm(self) -> CommColumns:
         nodes = [e.node for e in self._endpoints]
         n = len(nodes)
-        errors = np.fromiter((x.counters.errors for x in nodes), np.int64, n)
-        received = np.fromiter((x.counters.received for x in nodes), np.int64, n)
-        return CommColumns.from_counts(errors, received)
+        rows = [x.comm_counts() for x in nodes]
+        errors = np.fromiter((r[0] for r in rows), np.int64, n)
+        received = np.fromiter((r[1] for r in rows), np.int64, n)
+        dropped = np.fromiter((r[2] for r in rows), np.int64, n)
+        counts = np.array([r[3] for r in rows], np.int64).reshape(n, 4)
+        return CommColumns.from_counts(errors, received, dropped, counts)
 
 
 def _column(values: list, dtype=None):

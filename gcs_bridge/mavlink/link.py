@@ -16,16 +16,18 @@ per instant and address instead of one per frame; every receiver we know
 datagram. Frames to one address keep their order (and so their sequence
 numbers) across datagrams; counters and the tlog still count frames.
 
-Incoming datagrams are parsed by a robust pymavlink parser kept per peer. A
+Input comes in two stages (:mod:`gcs_bridge.mavlink.intake`), so that no
+flood can starve the loop. ``read`` takes every datagram the socket holds into
+one preallocated buffer and sorts it from its bytes alone: bad magic, bad
+length, unknown message, a frame for another system (its target byte; in a
+swarm QGroundControl sends every vehicle's traffic to every vehicle), bad CRC
+-- each counted by reason, none decoded. Well-formed frames wait in a queue per
+source address. ``take`` then decodes (pymavlink), logs and hands to the
+services a bounded share per control period, round-robin over the peers. A
 datagram carries whole frames: bytes left over at its end (a truncated frame)
-are counted and dropped, never carried into the next datagram. Bad CRCs, bad
-prefixes and unknown message ids are counted too (SYS_STATUS errors_comm /
-drop_rate_comm); nothing a peer sends raises.
-
-Before any decode, frames addressed to another system are cut out of each
-datagram by reading their target byte (:mod:`gcs_bridge.mavlink.routing`): in
-a swarm, QGroundControl sends every vehicle's traffic to every vehicle. They
-are counted (``foreign_in``), not decoded, and are no errors in SYS_STATUS.
+are counted and dropped, never carried into the next datagram. The kernel's
+own drops on the socket (SO_RXQ_OVFL) are counted too; all of it reaches
+SYS_STATUS and the summary line, and nothing a peer sends raises.
 
 A :class:`VehicleEndpoint` is one vehicle's MAVLink side: its sans-I/O
 :class:`~gcs_bridge.mavlink.node.MavlinkNode`, its links and its place in the
@@ -63,7 +65,7 @@ from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
-from gcs_bridge.mavlink.routing import drop_foreign_frames
+from gcs_bridge.mavlink.intake import DropCounts, DropReason, DropTotals, FrameFilter, Intake, sort_frames
 from gcs_bridge.mavlink.telemetry import (
     DEFAULT_HOME,
     GCS_RATES_HZ,
@@ -86,12 +88,29 @@ MAX_DATAGRAM = 65535
 # IPv4/UDP headers and room for tunnels, so a bundle is never fragmented on the way.
 # A MAVLink 2 frame is at most 280 bytes, so any frame fits.
 MAX_BUNDLE_BYTES = 1400
-MAX_DATAGRAMS_PER_POLL = 256   # bound the input work of one poll (all sockets together) under a flood
+MAX_DATAGRAMS_PER_POLL = 2048  # datagrams one poll reads (sorts), all sockets together
+READ_WALL_S = 0.0015           # and at most this long (wall) per poll: the rest waits, or the kernel drops it
 MAX_PEERS = 16                 # per link; least recently heard is dropped beyond this
 FD_HEADROOM = 64               # file descriptors a swarm process needs besides its sockets (zenoh, logs, epoll)
 
 
 Address = tuple[str, int]
+
+
+# Linux: the kernel's count of datagrams dropped on a socket, as ancillary data of recvmsg.
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if os.name == "posix" else -1)
+_OVERFLOW_CMSG_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def _enable_overflow_count(sock: socket.socket) -> bool:
+    """Ask for SO_RXQ_OVFL on ``sock``; False where the platform has none."""
+    if SO_RXQ_OVFL < 0 or not _OVERFLOW_CMSG_SPACE or not hasattr(sock, "recvmsg_into"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+    except OSError:
+        return False
+    return True
 
 
 def parse_udp_url(url: str) -> Address:
@@ -139,7 +158,7 @@ class LinkCounters:
     bytes_in: int = 0
     datagrams_decoded: int = 0   # handed to the parser (not those holding only foreign frames)
     frames_in: int = 0
-    bad_in: int = 0          # bad frames, truncated tails, unknown messages
+    bad_in: int = 0          # bad frames, truncated tails, unknown messages (intake.DropReason: as of the last read)
     foreign_in: int = 0      # frames for another system, dropped undecoded (routing, not an error)
     frames_out: int = 0
     datagrams_out: int = 0   # sendto calls that succeeded (a bundle of frames each)
@@ -156,7 +175,10 @@ class UdpLink:
         compid: int = mavlink2.MAV_COMP_ID_AUTOPILOT1,
         tlog: TlogWriter | None = None,
         wall_clock: Callable[[], float] = time.time,
+        frame_filter: FrameFilter | None = None,
     ) -> None:
+        """``frame_filter``: the check each well-formed frame passes before it is
+        queued (intake.FrameFilter; signing's)."""
         host, port = plan.bind
         if port in RESERVED_PORTS:
             raise ValueError(f"link {plan.name}: port {port} belongs to the ground station/API client; bind another")
@@ -174,7 +196,12 @@ class UdpLink:
         self.sysid = sysid
         self.framer = Framer(sysid, compid)      # frames and sequence numbers of everything this link sends
         self._mav = mavlink2.MAVLink(None, sysid, compid)   # pymavlink's packer, for a link that signs
-        self._parsers: dict[Address, mavlink2.MAVLink] = {}
+        self._decoder = mavlink2.MAVLink(None, 0, 0)        # decodes the frames the intake serves
+        self._decoder.robust_parsing = True
+        self.intake = Intake(sysid, frame_filter=frame_filter)
+        self._buf = bytearray(MAX_DATAGRAM)                 # every datagram is read into this one buffer
+        self._overflow_option = _enable_overflow_count(self._sock)
+        self._kernel_drops = 0                              # the socket's drop count as last read
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self._tlog = tlog
         self._wall_clock = wall_clock
@@ -186,68 +213,104 @@ class UdpLink:
 
     # ---- receive -------------------------------------------------------------
 
-    def _parser(self, addr: Address) -> mavlink2.MAVLink:
-        parser = self._parsers.get(addr)
-        if parser is None:
-            if len(self._parsers) >= 4 * MAX_PEERS:   # random sources must not grow memory
-                self._parsers.clear()
-            parser = mavlink2.MAVLink(None, 0, 0)
-            parser.robust_parsing = True
-            self._parsers[addr] = parser
-        return parser
-
-    def parse_datagram(self, data: bytes, addr: Address) -> tuple[list[mavlink2.MAVLink_message], int]:
-        """Whole frames of one datagram, and how many bad pieces it held."""
-        parser = self._parser(addr)
-        bad = 0
-        good: list[mavlink2.MAVLink_message] = []
-        try:
-            msgs = parser.parse_buffer(data) or []
-        except Exception:   # robust parsing should not raise; if it does, the datagram is bad
-            msgs, bad = [], 1
-        for m in msgs:
-            kind = m.get_type()
-            if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):
-                bad += 1
-            else:
-                good.append(m)
-        if parser.buf_len() > 0:   # a truncated frame at the end: drop it, do not carry it over
-            bad += 1
-        parser.buf = bytearray()
-        parser.buf_index = 0
-        parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        return good, bad
-
-    def receive(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL) -> tuple[list[tuple[Address, mavlink2.MAVLink_message]], int]:
-        out: list[tuple[Address, mavlink2.MAVLink_message]] = []
-        bad_total = 0
-        for _ in range(max_datagrams):
+    def read(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL, deadline: float | None = None,
+             wall: Callable[[], float] = time.perf_counter) -> int:
+        """The cheap stage (:mod:`gcs_bridge.mavlink.intake`): read what the socket
+        holds, at most ``max_datagrams`` and (checked every few datagrams) until
+        ``wall()`` passes ``deadline``; sort each datagram into the intake's
+        per-peer queues. Returns how many datagrams were read. The first read of
+        each call also collects the kernel's count of datagrams it dropped on this
+        socket (SO_RXQ_OVFL)."""
+        sock, buf, intake, c = self._sock, self._buf, self.intake, self.counters
+        sort, recv_into = intake.sort, sock.recvfrom_into
+        count = got = 0
+        if max_datagrams > 0 and self._overflow_option:
             try:
-                data, addr = self._sock.recvfrom(MAX_DATAGRAM)
+                n, ancillary, _, addr = sock.recvmsg_into([buf], _OVERFLOW_CMSG_SPACE)
+            except (BlockingIOError, InterruptedError):
+                return 0
+            except OSError:
+                c.receive_errors += 1
+                return 0
+            for level, kind, value in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                    total = int.from_bytes(value[:4], "little")
+                    intake.note_kernel_drops((total - self._kernel_drops) & 0xFFFFFFFF)
+                    self._kernel_drops = total
+            count = got = 1
+            c.bytes_in += n
+            if sort(buf, n, addr):
+                c.datagrams_decoded += 1
+        while count < max_datagrams:
+            try:
+                n, addr = recv_into(buf)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
-                self.counters.receive_errors += 1
+                c.receive_errors += 1
+                count += 1
                 continue
-            self.counters.datagrams_in += 1
-            self.counters.bytes_in += len(data)
-            data, foreign = drop_foreign_frames(data, self.sysid)
-            if foreign:
-                self.counters.foreign_in += foreign
-                if not data:
-                    continue
-            self.counters.datagrams_decoded += 1
-            msgs, bad = self.parse_datagram(data, addr)
-            bad_total += bad
-            if msgs:
-                self._remember(addr)
-                for m in msgs:
-                    if self._tlog is not None:
-                        self._tlog.write(m.get_msgbuf(), self._wall_clock())
-                    out.append((addr, m))
+            count += 1
+            got += 1
+            c.bytes_in += n
+            if sort(buf, n, addr):
+                c.datagrams_decoded += 1
+            if deadline is not None and not count & 31 and wall() > deadline:
+                break
+        c.datagrams_in += got
+        drops = intake.drops
+        c.foreign_in = drops[DropReason.FOREIGN]
+        c.bad_in = drops.corrupted + drops[DropReason.UNKNOWN_MESSAGE]
+        return count
+
+    def take(self, now_s: float | None = None) -> list[tuple[Address, mavlink2.MAVLink_message]]:
+        """The costly stage: decode what the intake serves now (round-robin over
+        peers, within this control period's budget; ``now_s`` None: everything
+        queued), write it to the tlog, remember its senders."""
+        intake = self.intake
+        if not intake.has_waiting():
+            return []
+        return self._decode(intake.serve(now_s) if now_s is not None else intake.drain())
+
+    def _decode(self, frames: list[tuple[Address, bytes]]) -> list[tuple[Address, mavlink2.MAVLink_message]]:
+        out: list[tuple[Address, mavlink2.MAVLink_message]] = []
+        decode, tlog = self._decoder.decode, self._tlog
+        drops = self.intake.drops.counts
+        for addr, frame in frames:
+            try:
+                msg = decode(bytearray(frame))
+            except Exception:   # passed the sort, yet pymavlink refuses it: counted, never raised
+                drops[DropReason.UNDECODABLE] += 1
+                continue
+            if tlog is not None:
+                tlog.write(frame, self._wall_clock())
+            self._remember(addr)
+            out.append((addr, msg))
         self.counters.frames_in += len(out)
-        self.counters.bad_in += bad_total
-        return out, bad_total
+        self.counters.bad_in = self.intake.drops.corrupted + self.intake.drops[DropReason.UNKNOWN_MESSAGE]
+        return out
+
+    def parse_datagram(self, data: bytes, addr: Address) -> tuple[list[mavlink2.MAVLink_message], int]:
+        """Whole frames of one datagram for this system, and how many bad pieces it
+        held (the sort's reasons but ``foreign``; nothing is queued or counted)."""
+        drops = [0] * len(DropReason)
+        spans = sort_frames(data, len(data), self.sysid, drops)
+        msgs = []
+        for start, end in spans:
+            try:
+                msgs.append(self._decoder.decode(bytearray(data[start:end])))
+            except Exception:
+                drops[DropReason.UNDECODABLE] += 1
+        return msgs, sum(drops) - drops[DropReason.FOREIGN]
+
+    def receive(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL) -> tuple[list[tuple[Address, mavlink2.MAVLink_message]], int]:
+        """Read (at most max_datagrams) and decode everything queued, without the
+        per-period budget: for scripts and tests that drive a link by hand. The
+        second value is how many pieces this call dropped as bad."""
+        before = self.intake.drops.dropped - self.intake.drops[DropReason.SHED]
+        self.read(max_datagrams)
+        out = self.take(None)
+        return out, self.intake.drops.dropped - self.intake.drops[DropReason.SHED] - before
 
     def _remember(self, addr: Address) -> None:
         if addr == self.destination:
@@ -488,7 +551,9 @@ class VehicleEndpoint:
         try:
             for plan in plans:
                 links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog))
-            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared)
+            # SYS_STATUS reports what all the vehicle's links dropped before decoding
+            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared,
+                               drops=DropTotals([link.intake.drops for link in links]))
             if rate_cap_hz is not None:
                 node.cap_stream_rates(rate_cap_hz)
             return cls(vehicle, node, links, tlog=tlog)
@@ -524,19 +589,23 @@ class VehicleEndpoint:
             return True
         return False
 
-    def receive(self, link: UdpLink, now_s: float, max_datagrams: int) -> int:
-        """Handle what one of this endpoint's links has (at most max_datagrams);
-        returns how many datagrams that took from the socket. The replies to
-        all of it leave together, after it."""
-        c = link.counters
-        before = c.datagrams_in + c.receive_errors
-        messages, bad = link.receive(max_datagrams)
-        if bad:
-            self.node.note_bad_frames(bad)
+    def receive(self, link: UdpLink, now_s: float, max_datagrams: int, deadline: float | None = None) -> int:
+        """Read what one of this endpoint's links has (at most max_datagrams, until
+        the wall ``deadline``), then serve it; returns how many datagrams that took
+        from the socket."""
+        read = link.read(max_datagrams, deadline)
+        self.serve(link, now_s)
+        return read
+
+    def serve(self, link: UdpLink, now_s: float) -> bool:
+        """The costly stage of one link: decode and handle this control period's
+        share of its queued frames (intake.Intake.serve); the replies to all of it
+        leave together, after it. Whether anything was handled."""
+        messages = link.take(now_s)
         for addr, msg in messages:
             self._queue(self.node.handle(msg, now_s, Peer(link.name, addr)))
         self.flush()
-        return c.datagrams_in + c.receive_errors - before
+        return bool(messages)
 
     def deliver(self, outgoing: list[Outgoing]) -> None:
         """Send ``outgoing`` now (each to whom its ``to`` says)."""
@@ -629,9 +698,11 @@ class MavlinkBridge:
     vehicle itself; for a swarm, the batch that steps them all).
     """
 
-    def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet_streams: FleetStreams | None = None) -> None:
+    def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet_streams: FleetStreams | None = None,
+                 *, wall_clock: Callable[[], float] = time.perf_counter) -> None:
         """``fleet_streams``: the batch encoder of the endpoints' shared schedules
-        (open_swarm builds it for the vehicles of one fleet)."""
+        (open_swarm builds it for the vehicles of one fleet). ``wall_clock``:
+        what bounds the reading of one poll (READ_WALL_S)."""
         if not endpoints:
             raise ValueError("a bridge needs at least one vehicle endpoint")
         self.endpoints = list(endpoints)
@@ -646,7 +717,10 @@ class MavlinkBridge:
         # endpoints that ran timers or had input.
         self._known: list[object] = [_UNKNOWN] * len(self.endpoints)
         self._heap: list[tuple[float, int]] = []
-        self._next_first = 0            # where the next poll starts serving ready sockets
+        self._next_first = 0            # where the next poll starts reading ready sockets
+        self._waiting: dict[tuple[int, UdpLink], None] = {}   # links with frames queued, in serving order
+        self._backlog_s: float | None = None   # when their next share is due (the next control period)
+        self._wall = wall_clock                # bounds the cheap stage's reading per poll
         for i in range(len(self.endpoints)):
             self._refresh(i)
 
@@ -731,6 +805,9 @@ class MavlinkBridge:
         while heap and known[heap[0][1]] != heap[0][0]:
             heapq.heappop(heap)
         first = heap[0][0] if heap else None
+        backlog = self._backlog_s
+        if backlog is not None and (first is None or backlog < first):
+            first = backlog
         if self.fleet_streams is not None:
             shared = self.fleet_streams.deadline()
             if shared is not None and (first is None or shared < first):
@@ -760,8 +837,14 @@ class MavlinkBridge:
         for i in due:
             endpoints[i].flush()
             self._refresh(i)
+        if self._backlog_s is not None and self._backlog_s <= limit:
+            self._serve(now)
 
     def poll(self, sim, timeout_s: float) -> bool:
+        """Read every ready socket (the cheap stage, at most MAX_DATAGRAMS_PER_POLL
+        datagrams and READ_WALL_S together), then serve each link's share of the
+        costly work; frames beyond a link's share wait for the next control
+        period (``deadline``)."""
         try:
             ready = self._selector.select(max(0.0, timeout_s))
         except InterruptedError:
@@ -770,23 +853,37 @@ class MavlinkBridge:
             return False
         now = sim.time_s
         budget = MAX_DATAGRAMS_PER_POLL
-        share = max(1, budget // len(ready))
+        deadline = self._wall() + READ_WALL_S
         first = self._next_first % len(ready)
-        touched: dict[int, None] = {}
+        waiting = self._waiting
         served = 0
         for k in range(len(ready)):
-            if budget <= 0:
+            if budget <= 0 or (k and self._wall() > deadline):
                 break
             i, link = ready[(first + k) % len(ready)][0].data
-            budget -= self.endpoints[i].receive(link, now, min(share, budget))
-            touched[i] = None
+            budget -= link.read(budget, deadline, self._wall)
+            if link.intake.has_waiting():
+                waiting[(i, link)] = None
             served += 1
-        # a flood that used the whole budget: the sockets not served go first next time
+        # a flood that used the whole budget: the sockets not read go first next time
         self._next_first = first + served
+        self._serve(now)
+        return True
+
+    def _serve(self, now: float) -> None:
+        """The costly stage of every link with frames waiting, then their events."""
+        waiting = self._waiting
+        touched: dict[int, None] = {}
+        for key in list(waiting):
+            i, link = key
+            self.endpoints[i].serve(link, now)
+            touched[i] = None
+            if not link.intake.has_waiting():
+                del waiting[key]
+        self._backlog_s = min((link.intake.next_period_s(now) for _, link in waiting), default=None)
         for i in touched:
             self.endpoints[i].send_events()
             self._refresh(i)
-        return True
 
     def close(self) -> None:
         self._selector.close()
@@ -797,16 +894,24 @@ class MavlinkBridge:
         """The counters of every vehicle and link, summed (the summary line's figures)."""
         nodes = [e.node for e in self.endpoints]
         links = [link for e in self.endpoints for link in e.links.values()]
+        drops = DropTotals([link.intake.drops for link in links])
         return {
             "in": sum(n.counters.received for n in nodes),
-            "bad": sum(n.counters.bad_frames for n in nodes),
-            "unknown": sum(n.counters.unknown_messages for n in nodes),
-            "foreign": sum(link.counters.foreign_in for link in links),
+            "bad": sum(n.counters.bad_frames for n in nodes) + drops.corrupted,
+            "unknown": sum(n.counters.unknown_messages for n in nodes) + drops[DropReason.UNKNOWN_MESSAGE],
+            "foreign": drops[DropReason.FOREIGN],
             "out": sum(link.counters.frames_out for link in links),
             "send_errors": sum(link.counters.send_errors for link in links),
             "commands": sum(n.commands.counters.received for n in nodes),
             "setpoints": sum(n.offboard.counters.accepted for n in nodes),
             "setpoints_rejected": sum(n.offboard.counters.rejected for n in nodes),
+            # input dropped before decoding, by reason (intake.DropReason)
+            "bad_magic": drops[DropReason.BAD_MAGIC],
+            "bad_length": drops[DropReason.BAD_LENGTH],
+            "bad_crc": drops[DropReason.BAD_CRC],
+            "rejected": drops[DropReason.REJECTED],
+            "shed": drops[DropReason.SHED],
+            "kernel_drops": drops[DropReason.KERNEL],
         }
 
     def summary(self) -> str:

@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.ftp import FtpService
+from gcs_bridge.mavlink.intake import DropCounts, DropReason, DropTotals
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.flyview import FlyViewCommands
 from gcs_bridge.mavlink.manual import ManualControlService
@@ -127,9 +128,11 @@ class MavlinkNode:
         param_period_s: float = 0.002,
         messages: MessageCache | None = None,
         shared: Mapping[str, SharedSchedule] | None = None,
+        drops: DropCounts | DropTotals | None = None,
     ) -> None:
         """``messages``: a cache shared with the vehicle's other senders (the zenoh
         mirror), built on this same ``ctx``; by default the node has its own.
+        ``drops``: what the vehicle's links dropped before decoding (intake), for SYS_STATUS.
         ``shared``: per link name, a schedule shared with other vehicles (whose
         streams someone else sends; see the module docstring)."""
         if messages is not None and messages.ctx != ctx:
@@ -151,6 +154,7 @@ class MavlinkNode:
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
         self.ftp = FtpService(ctx)
         self.counters = NodeCounters()
+        self.drops = DropCounts() if drops is None else drops
 
     def cap_stream_rates(self, max_hz: float, now_s: float = 0.0) -> None:
         """Cap every stream of every link at ``max_hz`` (StreamScheduler.cap_rates)."""
@@ -164,7 +168,17 @@ class MavlinkNode:
         self.counters.bad_frames += n
 
     def comm_stats(self) -> CommStats:
-        return CommStats.from_counts(self.counters.errors, self.counters.received)
+        return CommStats.from_counts(*self.comm_counts())
+
+    def comm_counts(self) -> tuple[int, int, int, tuple[int, int, int, int]]:
+        """CommStats.from_counts's arguments: errors (corrupted or unknown, before
+        or after the decode), frames handled, everything dropped, and
+        errors_count1..4 (bad CRC, shed by the input bound, kernel socket drops,
+        rejected by the links' frame filter)."""
+        c, d = self.counters, self.drops
+        errors = c.errors + d.corrupted + d[DropReason.UNKNOWN_MESSAGE]
+        return errors, c.received, c.errors + d.dropped, (
+            d[DropReason.BAD_CRC], d[DropReason.SHED], d[DropReason.KERNEL], d[DropReason.REJECTED])
 
     # ---- input ----------------------------------------------------------------
 

@@ -50,12 +50,21 @@ class CommStats:
 
     errors_comm: int = 0
     drop_rate_comm: int = 0
+    errors_count1: int = 0      # bad CRC (autopilot-specific, MAVLink says; PX4 sends 0)
+    errors_count2: int = 0      # shed by the input bound (a peer's queue full)
+    errors_count3: int = 0      # lost in the socket's buffer (the kernel's count)
+    errors_count4: int = 0      # rejected by a link's frame filter (unsigned while signing)
 
     @classmethod
-    def from_counts(cls, errors: int, received: int) -> CommStats:
-        total = errors + received
-        rate = 0 if total == 0 else round(10000 * errors / total)
-        return cls(errors_comm=min(errors, UINT16_MAX), drop_rate_comm=min(rate, 10000))
+    def from_counts(cls, errors: int, received: int, dropped: int | None = None,
+                    counts: tuple[int, int, int, int] = (0, 0, 0, 0)) -> CommStats:
+        """``dropped``: everything not handled (errors by default), the share
+        drop_rate_comm reports; ``counts``: errors_count1..4. Each clamps at 65535."""
+        dropped = errors if dropped is None else dropped
+        total = dropped + received
+        rate = 0 if total == 0 else round(10000 * dropped / total)
+        c1, c2, c3, c4 = (min(c, UINT16_MAX) for c in counts)
+        return cls(min(errors, UINT16_MAX), min(rate, 10000), c1, c2, c3, c4)
 
 
 # AUTOPILOT_VERSION.uid: "mq" in the top bytes, the vehicle id below.
