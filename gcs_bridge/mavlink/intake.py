@@ -302,6 +302,7 @@ class Intake:
         if spans:
             queued = self._enqueue(data, spans, addr)
             stats.queued += queued
+            stats.dropped += len(spans) - queued      # shed or refused by the filter
         if any(scratch):
             counts = self.drops.counts
             for i, k in enumerate(scratch):
