@@ -25,7 +25,7 @@ from gcs_bridge.mavlink.intake import (
     Intake,
     sort_frames,
 )
-from gcs_bridge.mavlink.link import MavlinkBridge, VehicleEndpoint, default_link_plans
+from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
 from gcs_bridge.mavlink.telemetry import TelemetryContext
 from vehicle.sim import Vehicle
 
@@ -154,11 +154,11 @@ def _udp() -> socket.socket:
 
 
 def test_a_real_bridge_applies_every_setpoint_of_a_client_beside_a_flood_in_one_period():
-    """Real sockets on loopback, a real vehicle; the wall bound of the read is
-    stopped, so only counts decide."""
+    """Real sockets on loopback, a real vehicle; no bound in wall time, so only
+    counts decide."""
     vehicle = Vehicle()
-    endpoint = VehicleEndpoint.open(vehicle, TelemetryContext(sysid=1, instance=30), default_link_plans(30))
-    bridge = MavlinkBridge([endpoint], wall_clock=lambda: 0.0)
+    bridge = MavlinkBridge.open(vehicle, TelemetryContext(sysid=1, instance=30), default_link_plans(30),
+                                work_clock=None)
     flooder, client = _udp(), _udp()
     api = bridge.links["api"]
     try:

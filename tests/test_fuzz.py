@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import common as M
 
 from gcs_bridge.mavlink.framing import Framer, wire_format
 from gcs_bridge.mavlink.intake import DropReason, Intake, sort_frames
-from gcs_bridge.mavlink.link import MavlinkBridge, VehicleEndpoint, default_link_plans
+from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
 from gcs_bridge.mavlink.mission import HANDLED as MISSION_MESSAGES
 from gcs_bridge.mavlink.node import MavlinkNode, Peer
 from gcs_bridge.mavlink.routing import TARGET_SYSTEM_OFFSET
@@ -228,8 +228,8 @@ def test_any_datagrams_through_a_real_bridge_are_counted(datagrams):
     import socket
 
     vehicle = Vehicle()
-    endpoint = VehicleEndpoint.open(vehicle, TelemetryContext(sysid=SYSID, instance=31), default_link_plans(31))
-    bridge = MavlinkBridge([endpoint], wall_clock=lambda: 0.0)
+    bridge = MavlinkBridge.open(vehicle, TelemetryContext(sysid=SYSID, instance=31), default_link_plans(31),
+                                work_clock=None)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         gcs = bridge.links["gcs"]

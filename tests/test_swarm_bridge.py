@@ -214,8 +214,7 @@ def test_sysids_repeat_across_networks_but_uids_do_not(flown):
 def test_one_poll_reads_every_socket_and_serves_a_bounded_share_of_each():
     """The cheap stage reads everything that arrived; the costly one serves each
     link FRAMES_PER_PERIOD frames a control period, the rest in later periods."""
-    bridge, sim = open_swarm(range(2000, 2004))
-    bridge._wall = lambda: 0.0                               # the read bound in wall time never cuts in
+    bridge, sim = open_swarm(range(2000, 2004), work_clock=None)   # no bound in wall time: only counts decide
     client = udp()
     try:
         links = [link for e in bridge.endpoints for link in e.links.values()]

@@ -166,18 +166,25 @@ WIRE_RULES = wire_rules()
 def sort_frames(data, n: int, sysid: int, drops: list[int]) -> list[tuple[int, int]]:
     """(start, end) of each well-formed frame for ``sysid`` (or broadcast) in
     ``data[:n]``; every other piece is counted in ``drops`` (indexed by
-    DropReason). Never raises for any bytes. ``data``: bytes, bytearray or a
-    memoryview of them."""
+    DropReason). Never raises for any bytes. ``data``: bytes or a bytearray
+    (a link's receive buffer, of which only the first ``n`` bytes count)."""
+    return _sort(data, n, sysid, drops)[0]
+
+
+def _sort(data, n: int, sysid: int, drops: list[int]) -> tuple[list[tuple[int, int]], int]:
+    """sort_frames, and how many of the pieces it counted were lost (all but foreign)."""
     out: list[tuple[int, int]] = []
     rules = WIRE_RULES
     pos = 0
     bad = 0
+    lost = 0
     resyncing = False            # skipping the rest of a bad frame: its bytes are not counted again
     while pos < n:
         magic = data[pos]
         if magic != MAGIC_V2 and magic != MAGIC_V1:
             if not resyncing:
                 drops[DropReason.BAD_MAGIC] += 1
+                lost += 1
                 bad += 1
             nxt = _next_magic(data, pos + 1, n)
             if nxt < 0 or bad > MAX_BAD_PER_DATAGRAM:
@@ -190,6 +197,7 @@ def sort_frames(data, n: int, sysid: int, drops: list[int]) -> list[tuple[int, i
             header = HEADER_V2
             if pos + header > n:
                 drops[DropReason.BAD_LENGTH] += 1
+                lost += 1
                 break
             length = data[pos + 1]
             msgid = data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16
@@ -200,20 +208,24 @@ def sort_frames(data, n: int, sysid: int, drops: list[int]) -> list[tuple[int, i
             header = HEADER_V1
             if pos + header > n:
                 drops[DropReason.BAD_LENGTH] += 1
+                lost += 1
                 break
             length = data[pos + 1]
             msgid = data[pos + 5]
             end = pos + header + length + CRC_LEN
         if end > n:                                  # cut short: the datagram's tail, never carried over
             drops[DropReason.BAD_LENGTH] += 1
+            lost += 1
             break
         rule = rules.get(msgid)
         if rule is None:
             drops[DropReason.UNKNOWN_MESSAGE] += 1
+            lost += 1
             pos = end
             continue
         if length > rule.max_length:
             drops[DropReason.BAD_LENGTH] += 1
+            lost += 1
         else:
             ofs = rule.target_offset
             # MAVLink 2 truncates trailing zeros: a target past the payload is 0 (broadcast)
@@ -229,13 +241,14 @@ def sort_frames(data, n: int, sysid: int, drops: list[int]) -> list[tuple[int, i
                 pos = end
                 continue
             drops[DropReason.BAD_CRC] += 1
+            lost += 1
         # a bad frame: its length byte cannot be trusted; look for the next magic after its start
         bad += 1
         if bad > MAX_BAD_PER_DATAGRAM:
             break
         pos += 1
         resyncing = True
-    return out
+    return out, lost
 
 
 def _next_magic(data, start: int, n: int) -> int:
@@ -281,15 +294,13 @@ class Intake:
         self.peers: OrderedDict[Address, PeerStats] = OrderedDict()   # the most recently heard peers
         self._tracked = tracked_peers
         self.frames_served = 0
-        self._scratch = [0] * len(DropReason)
 
     # ---- stage 1 and 2: every datagram -------------------------------------
 
     def sort(self, data, n: int, addr: Address) -> int:
         """Sort one datagram (``data[:n]``) from ``addr``; queue its frames for us.
         Returns how many frames were queued."""
-        scratch = self._scratch
-        spans = sort_frames(data, n, self.sysid, scratch)
+        spans, lost = _sort(data, n, self.sysid, self.drops.counts)
         stats = self.peers.get(addr)
         if stats is None:
             stats = self.peers[addr] = PeerStats()
@@ -298,19 +309,12 @@ class Intake:
         else:
             self.peers.move_to_end(addr)
         stats.datagrams += 1
-        queued = 0
-        if spans:
-            queued = self._enqueue(data, spans, addr)
-            stats.queued += queued
-            stats.dropped += len(spans) - queued      # shed or refused by the filter
-        if any(scratch):
-            counts = self.drops.counts
-            for i, k in enumerate(scratch):
-                if k:
-                    counts[i] += k
-                    if i != DropReason.FOREIGN:
-                        stats.dropped += k
-                    scratch[i] = 0
+        stats.dropped += lost
+        if not spans:
+            return 0
+        queued = self._enqueue(data, spans, addr)
+        stats.queued += queued
+        stats.dropped += len(spans) - queued      # shed or refused by the filter
         return queued
 
     def _enqueue(self, data, spans: list[tuple[int, int]], addr: Address) -> int:

@@ -89,7 +89,13 @@ MAX_DATAGRAM = 65535
 # A MAVLink 2 frame is at most 280 bytes, so any frame fits.
 MAX_BUNDLE_BYTES = 1400
 MAX_DATAGRAMS_PER_POLL = 2048  # datagrams one poll reads (sorts), all sockets together
-READ_WALL_S = 0.0015           # and at most this long (wall) per poll: the rest waits, or the kernel drops it
+# Input work (reading, sorting, decoding, the services) may take this share of the
+# wall clock in CPU time, in bursts of at most INPUT_BURST_S: what is left waits in the queues
+# or the socket (where, past its buffer, the kernel drops and counts it). So even
+# a flood faster than the sort keeps the loop in real time, catching up included.
+INPUT_SHARE = 0.5
+INPUT_BURST_S = 0.002
+TAKE_CHUNK = 4                 # frames decoded between looks at the wall clock
 MAX_PEERS = 16                 # per link; least recently heard is dropped beyond this
 FD_HEADROOM = 64               # file descriptors a swarm process needs besides its sockets (zenoh, logs, epoll)
 
@@ -263,14 +269,26 @@ class UdpLink:
         c.bad_in = drops.corrupted + drops[DropReason.UNKNOWN_MESSAGE]
         return count
 
-    def take(self, now_s: float | None = None) -> list[tuple[Address, mavlink2.MAVLink_message]]:
+    def take(self, now_s: float | None = None, deadline: float | None = None,
+             wall: Callable[[], float] = time.perf_counter) -> list[tuple[Address, mavlink2.MAVLink_message]]:
         """The costly stage: decode what the intake serves now (round-robin over
-        peers, within this control period's budget; ``now_s`` None: everything
-        queued), write it to the tlog, remember its senders."""
+        peers, within this control period's budget, and until ``wall()`` passes
+        ``deadline`` if one is given; ``now_s`` None: everything queued), write
+        it to the tlog, remember its senders."""
         intake = self.intake
         if not intake.has_waiting():
             return []
-        return self._decode(intake.serve(now_s) if now_s is not None else intake.drain())
+        if now_s is None:
+            return self._decode(intake.drain())
+        if deadline is None:
+            return self._decode(intake.serve(now_s))
+        out: list[tuple[Address, mavlink2.MAVLink_message]] = []
+        while wall() <= deadline:
+            frames = intake.serve(now_s, TAKE_CHUNK)
+            if not frames:
+                break
+            out += self._decode(frames)
+        return out
 
     def _decode(self, frames: list[tuple[Address, bytes]]) -> list[tuple[Address, mavlink2.MAVLink_message]]:
         out: list[tuple[Address, mavlink2.MAVLink_message]] = []
@@ -597,11 +615,13 @@ class VehicleEndpoint:
         self.serve(link, now_s)
         return read
 
-    def serve(self, link: UdpLink, now_s: float) -> bool:
+    def serve(self, link: UdpLink, now_s: float, deadline: float | None = None,
+              wall: Callable[[], float] = time.perf_counter) -> bool:
         """The costly stage of one link: decode and handle this control period's
-        share of its queued frames (intake.Intake.serve); the replies to all of it
-        leave together, after it. Whether anything was handled."""
-        messages = link.take(now_s)
+        share of its queued frames (intake.Intake.serve; until the wall
+        ``deadline``, if given); the replies to all of it leave together, after
+        it. Whether anything was handled."""
+        messages = link.take(now_s, deadline, wall)
         for addr, msg in messages:
             self._queue(self.node.handle(msg, now_s, Peer(link.name, addr)))
         self.flush()
@@ -699,10 +719,13 @@ class MavlinkBridge:
     """
 
     def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet_streams: FleetStreams | None = None,
-                 *, wall_clock: Callable[[], float] = time.perf_counter) -> None:
+                 *, work_clock: Callable[[], float] | None = time.thread_time) -> None:
         """``fleet_streams``: the batch encoder of the endpoints' shared schedules
-        (open_swarm builds it for the vehicles of one fleet). ``wall_clock``:
-        what bounds the reading of one poll (READ_WALL_S)."""
+        (open_swarm builds it for the vehicles of one fleet). ``work_clock``:
+        what measures the input work against its share of the wall
+        (INPUT_SHARE): this thread's CPU time, so that time the scheduler gives
+        to other processes is not charged to input; None: no such bound, only
+        the per-period frame budget (deterministic tests)."""
         if not endpoints:
             raise ValueError("a bridge needs at least one vehicle endpoint")
         self.endpoints = list(endpoints)
@@ -720,7 +743,9 @@ class MavlinkBridge:
         self._next_first = 0            # where the next poll starts reading ready sockets
         self._waiting: dict[tuple[int, UdpLink], None] = {}   # links with frames queued, in serving order
         self._backlog_s: float | None = None   # when their next share is due (the next control period)
-        self._wall = wall_clock                # bounds the cheap stage's reading per poll
+        self._wall = work_clock                # measures the input work (INPUT_SHARE)
+        self._tokens_s = INPUT_BURST_S         # CPU time input work may still take now
+        self._tokens_at = time.monotonic()     # when the allowance was last refilled (wall)
         for i in range(len(self.endpoints)):
             self._refresh(i)
 
@@ -734,13 +759,16 @@ class MavlinkBridge:
         tlog: TlogWriter | None = None,
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
+        work_clock: Callable[[], float] | None = time.thread_time,
     ) -> MavlinkBridge:
         """The bridge of one vehicle (``mavquad run``); see VehicleEndpoint.open."""
-        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz)])
+        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz)],
+                   work_clock=work_clock)
 
     @classmethod
     def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None,
-                   batch: bool | None = None) -> MavlinkBridge:
+                   batch: bool | None = None,
+                   work_clock: Callable[[], float] | None = time.thread_time) -> MavlinkBridge:
         """One bridge for many vehicles: raises the open-file limit as far as
         needed (and allowed), binds every link, and on any failure closes what
         it opened and re-raises.
@@ -767,7 +795,7 @@ class MavlinkBridge:
             streams = None
             if schedules:
                 streams = FleetStreams(members[0].vehicle.fleet, endpoints, {n: s.schedule for n, s in schedules.items()})
-            return cls(endpoints, streams)
+            return cls(endpoints, streams, work_clock=work_clock)
         except BaseException:
             for endpoint in endpoints:
                 endpoint.close()
@@ -838,13 +866,26 @@ class MavlinkBridge:
             endpoints[i].flush()
             self._refresh(i)
         if self._backlog_s is not None and self._backlog_s <= limit:
-            self._serve(now)
+            if self._input_wait() > 0.0:      # no input work left for now: look again next period
+                self._backlog_s = min(link.intake.next_period_s(now) for _, link in self._waiting)
+            else:
+                wall = self._wall
+                started = None if wall is None else wall()
+                self._serve(now, None if started is None else started + self._tokens_s)
+                if started is not None:
+                    self._spend(started)
 
     def poll(self, sim, timeout_s: float) -> bool:
         """Read every ready socket (the cheap stage, at most MAX_DATAGRAMS_PER_POLL
-        datagrams and READ_WALL_S together), then serve each link's share of the
-        costly work; frames beyond a link's share wait for the next control
-        period (``deadline``)."""
+        datagrams), then serve each link's share of the costly work; frames
+        beyond a link's share wait for the next control period (``deadline``).
+        All of it within the input work's share of the wall (INPUT_SHARE): with
+        none left, wait for it (at most ``timeout_s``) instead of reading."""
+        wait = self._input_wait()
+        if wait > 0.0:
+            if timeout_s > 0.0:
+                time.sleep(min(timeout_s, wait))
+            return False
         try:
             ready = self._selector.select(max(0.0, timeout_s))
         except InterruptedError:
@@ -852,34 +893,61 @@ class MavlinkBridge:
         if not ready:
             return False
         now = sim.time_s
+        wall = self._wall
+        started = None if wall is None else wall()
+        deadline = None if started is None else started + self._tokens_s
         budget = MAX_DATAGRAMS_PER_POLL
-        deadline = self._wall() + READ_WALL_S
         first = self._next_first % len(ready)
         waiting = self._waiting
         served = 0
         for k in range(len(ready)):
-            if budget <= 0 or (k and self._wall() > deadline):
+            if budget <= 0 or (k and deadline is not None and wall() > deadline):
                 break
             i, link = ready[(first + k) % len(ready)][0].data
-            budget -= link.read(budget, deadline, self._wall)
+            budget -= link.read(budget, deadline, wall)
             if link.intake.has_waiting():
                 waiting[(i, link)] = None
             served += 1
         # a flood that used the whole budget: the sockets not read go first next time
         self._next_first = first + served
-        self._serve(now)
+        self._serve(now, deadline)
+        if started is not None:
+            self._spend(started)
         return True
 
-    def _serve(self, now: float) -> None:
-        """The costly stage of every link with frames waiting, then their events."""
+    def _input_wait(self) -> float:
+        """Refill the input work's allowance; how long (wall) until some is back."""
+        if self._wall is None:
+            return 0.0
+        now = time.monotonic()
+        self._tokens_s = min(INPUT_BURST_S, self._tokens_s + (now - self._tokens_at) * INPUT_SHARE)
+        self._tokens_at = now
+        if self._tokens_s > 0.0:
+            return 0.0
+        # out of it: wait until half a burst is back, not for a sliver (each wake-up costs too)
+        return (0.5 * INPUT_BURST_S - self._tokens_s) / INPUT_SHARE
+
+    def _spend(self, started: float) -> None:
+        """Input work began at wall time ``started``: take it from the allowance
+        (which the same wall time refills at INPUT_SHARE)."""
+        self._tokens_s -= self._wall() - started
+
+    def _serve(self, now: float, deadline: float | None = None) -> None:
+        """The costly stage of every link with frames waiting (until the wall
+        ``deadline``), then their events."""
         waiting = self._waiting
         touched: dict[int, None] = {}
+        wall = self._wall
         for key in list(waiting):
+            if deadline is not None and wall() > deadline:
+                break
             i, link = key
-            self.endpoints[i].serve(link, now)
+            self.endpoints[i].serve(link, now, deadline, wall)
             touched[i] = None
             if not link.intake.has_waiting():
                 del waiting[key]
+            else:                         # the next serve starts with the link after it
+                waiting[key] = waiting.pop(key)
         self._backlog_s = min((link.intake.next_period_s(now) for _, link in waiting), default=None)
         for i in touched:
             self.endpoints[i].send_events()
