@@ -100,8 +100,12 @@ def test_a_good_clients_setpoints_are_all_served_in_the_period_a_flood_arrives()
             intake.sort(good[i // 2000], len(good[0]), B)
     served = intake.serve(0.5 * PERIOD_S)
     assert [f for addr, f in served if addr == B] == good
-    assert len(served) == FRAMES_PER_PERIOD          # the budget, all used: the rest of A's waits or is shed
-    assert intake.serve(0.9 * PERIOD_S) == []        # nothing more in the same period
+    # A gets its share of the period and no more: the rest of A's waits or is shed
+    assert len([f for addr, f in served if addr == A]) == intake.per_peer_share == FRAMES_PER_PERIOD // 2
+    assert intake.serve(0.9 * PERIOD_S) == []        # nothing more for A in the same period
+    late = setpoint(vx=2.0)                          # but B's setpoint arriving late in the period is served
+    intake.sort(late, len(late), B)
+    assert intake.serve(0.95 * PERIOD_S) == [(B, late)]
     assert intake.drops[DropReason.SHED] == 2000 - PER_PEER_FRAMES
     for reason in (DropReason.BAD_MAGIC, DropReason.BAD_LENGTH, DropReason.BAD_CRC, DropReason.FOREIGN):
         assert intake.drops[reason] == expect[reason]
@@ -110,11 +114,20 @@ def test_a_good_clients_setpoints_are_all_served_in_the_period_a_flood_arrives()
     assert intake.peers[B].dropped == 0
     # the next period serves A's queue, round-robin, and stops at the budget again
     nxt = intake.serve(intake.next_period_s(0.5 * PERIOD_S))
-    assert len(nxt) == FRAMES_PER_PERIOD and {addr for addr, _ in nxt} == {A}
+    assert len(nxt) == intake.per_peer_share and {addr for addr, _ in nxt} == {A}
+
+
+def test_many_flooding_peers_together_get_no_more_than_the_periods_budget():
+    intake = Intake(1)
+    for i in range(20):
+        for _ in range(10):
+            intake.sort(PARAM_READ, len(PARAM_READ), ("127.0.0.1", 43000 + i))
+    served = intake.serve(0.0)
+    assert len(served) == FRAMES_PER_PERIOD and len({addr for addr, _ in served}) == FRAMES_PER_PERIOD
 
 
 def test_round_robin_gives_each_peer_one_turn_before_anyone_a_second():
-    intake = Intake(1, frames_per_period=6)
+    intake = Intake(1, frames_per_period=6, per_peer_share=6)
     peers = [("127.0.0.1", 41000 + i) for i in range(3)]
     for i in range(10):
         intake.sort(HB, len(HB), peers[0])
@@ -179,8 +192,9 @@ def test_a_real_bridge_applies_every_setpoint_of_a_client_beside_a_flood_in_one_
             assert drops[reason] == expect[reason]
         assert drops[DropReason.KERNEL] == 0
         assert api.intake.peers[client.getsockname()].dropped == 0
-        # A's 50 PARAM_REQUEST_READs: the rest of this period's budget now, the others next period
-        assert api.counters.frames_in == FRAMES_PER_PERIOD and api.intake.waiting == 55 - FRAMES_PER_PERIOD
+        # A's 50 PARAM_REQUEST_READs: its share of this period now, the others in later periods
+        share = api.intake.per_peer_share
+        assert api.counters.frames_in == 5 + share and api.intake.waiting == 50 - share
         totals = bridge.totals()
         assert totals["bad_crc"] == expect[DropReason.BAD_CRC] and totals["foreign"] == expect[DropReason.FOREIGN]
         st = bridge.node.links["api"].encode_now("SYS_STATUS")

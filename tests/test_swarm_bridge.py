@@ -19,7 +19,7 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from gcs_bridge.mavlink.layout import addressing
-from gcs_bridge.mavlink.intake import FRAMES_PER_PERIOD, PER_PEER_FRAMES, PERIOD_S, DropReason
+from gcs_bridge.mavlink.intake import PER_PEER_FRAMES, PERIOD_S, DropReason
 from gcs_bridge.mavlink.link import MavlinkBridge, SwarmMember
 from vehicle.runtime import Runtime
 from vehicle.sim import Vehicle
@@ -213,7 +213,7 @@ def test_sysids_repeat_across_networks_but_uids_do_not(flown):
 
 def test_one_poll_reads_every_socket_and_serves_a_bounded_share_of_each():
     """The cheap stage reads everything that arrived; the costly one serves each
-    link FRAMES_PER_PERIOD frames a control period, the rest in later periods."""
+    link's one peer its share of a control period, the rest in later periods."""
     bridge, sim = open_swarm(range(2000, 2004), work_clock=None)   # no bound in wall time: only counts decide
     client = udp()
     try:
@@ -226,9 +226,10 @@ def test_one_poll_reads_every_socket_and_serves_a_bounded_share_of_each():
         assert [link.counters.datagrams_in for link in links] == [100] * len(links)
         # one peer may have PER_PEER_FRAMES waiting: the rest is shed and counted
         assert [link.intake.drops[DropReason.SHED] for link in links] == [100 - PER_PEER_FRAMES] * len(links)
-        assert [link.counters.frames_in for link in links] == [FRAMES_PER_PERIOD] * len(links)
+        share = links[0].intake.per_peer_share
+        assert [link.counters.frames_in for link in links] == [share] * len(links)
         assert bridge.deadline() <= PERIOD_S                     # the backlog's next share is a timer
-        for _ in range(50):                                      # bounded: the next period serves the rest
+        for _ in range(100):                                     # bounded: 8 periods serve the rest
             if bridge.deadline() is None or bridge.deadline() > sim.time_s + 1.0:
                 break
             while sim.time_s + 1e-12 < bridge.deadline():

@@ -24,10 +24,12 @@ two stages, and only the second one is bounded:
    frames are shed (counted). At most ``max_peers`` peers have frames waiting.
 3. **Serve** (:meth:`Intake.serve`): the costly work (decode, tlog, the
    services) takes frames round-robin over the peers, one frame per peer per
-   turn, at most ``frames_per_period`` per control period of simulated time.
-   A peer that sends a thousand frames in a period gets no more turns than one
-   that sends one, so a well-behaved client's setpoint is served in the period
-   it arrives however hard someone else floods the same port.
+   turn, at most ``frames_per_period`` per control period of simulated time,
+   and no peer more than ``per_peer_share`` of them (half), so there is room
+   left for a peer whose frame arrives late in the period. A peer that sends a
+   thousand frames in a period gets no more turns than one that sends one, so
+   a well-behaved client's setpoint is served in the period it arrives however
+   hard someone else floods the same port.
 
 Nothing here reads a clock or owns a socket: the link gives datagrams and
 simulated time, and takes frames to decode. Frames are never corrupted by
@@ -65,7 +67,7 @@ Address = tuple[str, int]
 
 # The default control period (vehicle.sim: 250 Hz): the costly stage's budget renews this often.
 PERIOD_S = 1.0 / 250.0
-FRAMES_PER_PERIOD = 32     # decoded and handled per link and control period: 8 000 frames/s at 1x
+FRAMES_PER_PERIOD = 16     # decoded and handled per link and control period: 4 000 frames/s at 1x
 PER_PEER_FRAMES = 64       # frames one peer may have waiting
 MAX_PEERS = 64             # peers with frames waiting, per link
 MAX_BAD_PER_DATAGRAM = 4   # resyncs inside one datagram; the rest of it is one more bad piece
@@ -277,7 +279,8 @@ class Intake:
 
     def __init__(self, sysid: int, *, drops: DropCounts | None = None, frames_per_period: int = FRAMES_PER_PERIOD,
                  per_peer: int = PER_PEER_FRAMES, max_peers: int = MAX_PEERS, period_s: float = PERIOD_S,
-                 frame_filter: FrameFilter | None = None, tracked_peers: int = 64) -> None:
+                 frame_filter: FrameFilter | None = None, tracked_peers: int = 64,
+                 per_peer_share: int | None = None) -> None:
         if frames_per_period < 1 or per_peer < 1 or max_peers < 1 or not period_s > 0.0:
             raise ValueError("intake budget, queue bound, peer bound and period must be positive")
         self.sysid = sysid
@@ -291,6 +294,10 @@ class Intake:
         self._turns: deque[Address] = deque()     # peers with frames waiting, in serving order
         self._period = -1
         self._left = frames_per_period
+        self._used: dict[Address, int] = {}      # frames each peer was served in this period
+        # no peer takes more than this of a period: the rest stays for peers whose
+        # frames arrive later in the same period
+        self.per_peer_share = max(1, frames_per_period // 2) if per_peer_share is None else per_peer_share
         self.peers: OrderedDict[Address, PeerStats] = OrderedDict()   # the most recently heard peers
         self._tracked = tracked_peers
         self.frames_served = 0
@@ -362,6 +369,7 @@ class Intake:
         period = int(now_s / self.period_s + 1e-9)
         if period != self._period:
             self._period, self._left = period, self.frames_per_period
+            self._used.clear()
         return self._left
 
     def next_period_s(self, now_s: float) -> float:
@@ -370,15 +378,26 @@ class Intake:
 
     def serve(self, now_s: float, limit: int | None = None, *, budget: bool = True) -> list[tuple[Address, bytes]]:
         """Frames to decode now, round-robin over peers (one per peer per turn),
-        within this period's allowance (and ``limit``, if given; ``budget``
-        False: only within ``limit``, or everything)."""
+        within this period's allowance and each peer's share of it (and
+        ``limit``, if given; ``budget`` False: only within ``limit``, or
+        everything)."""
         left = self.allowance(now_s) if budget else self.waiting
         if limit is not None:
             left = min(left, limit)
         out: list[tuple[Address, bytes]] = []
-        turns, queues = self._turns, self._queues
-        while left > 0 and turns:
+        turns, queues, used = self._turns, self._queues, self._used
+        share = self.per_peer_share
+        skipped = 0                       # peers passed over in a row: their share of this period is used
+        while left > 0 and turns and skipped < len(turns):
             addr = turns.popleft()
+            if budget:
+                n = used.get(addr, 0)
+                if n >= share:
+                    turns.append(addr)
+                    skipped += 1
+                    continue
+                used[addr] = n + 1
+            skipped = 0
             q = queues[addr]
             out.append((addr, q.popleft()))
             left -= 1
