@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as M
 
-from gcs_bridge.mavlink.framing import Framer, wire_format
+from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.intake import DropReason, Intake, sort_frames
 from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
 from gcs_bridge.mavlink.mission import HANDLED as MISSION_MESSAGES

@@ -62,10 +62,10 @@ from gcs_bridge.mavlink import layout
 from gcs_bridge.mavlink.batch import FRAME_OVERHEAD
 from gcs_bridge.mavlink.fleet_streams import FleetStreams
 from gcs_bridge.mavlink.framing import Framer
+from gcs_bridge.mavlink.intake import DropReason, DropTotals, FrameFilter, Intake, sort_frames
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
-from gcs_bridge.mavlink.intake import DropCounts, DropReason, DropTotals, FrameFilter, Intake, sort_frames
 from gcs_bridge.mavlink.telemetry import (
     DEFAULT_HOME,
     GCS_RATES_HZ,
@@ -95,7 +95,7 @@ MAX_DATAGRAMS_PER_POLL = 2048  # datagrams one poll reads (sorts), all sockets t
 # a flood faster than the sort keeps the loop in real time, catching up included.
 INPUT_SHARE = 0.5
 INPUT_BURST_S = 0.002
-TAKE_CHUNK = 4                 # frames decoded between looks at the wall clock
+TAKE_CHUNK = 4                 # frames decoded between looks at the work clock
 MAX_PEERS = 16                 # per link; least recently heard is dropped beyond this
 FD_HEADROOM = 64               # file descriptors a swarm process needs besides its sockets (zenoh, logs, epoll)
 
@@ -210,7 +210,7 @@ class UdpLink:
         self._kernel_drops = 0                              # the socket's drop count as last read
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self._tlog = tlog
-        self._wall_clock = wall_clock
+        self._work_clock = wall_clock
         self.counters = LinkCounters()
         self._pending: dict[Address, list[bytes]] = {}   # per address, the frames queued since the last flush
 
@@ -220,10 +220,10 @@ class UdpLink:
     # ---- receive -------------------------------------------------------------
 
     def read(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL, deadline: float | None = None,
-             wall: Callable[[], float] = time.perf_counter) -> int:
+             clock: Callable[[], float] = time.thread_time) -> int:
         """The cheap stage (:mod:`gcs_bridge.mavlink.intake`): read what the socket
         holds, at most ``max_datagrams`` and (checked every few datagrams) until
-        ``wall()`` passes ``deadline``; sort each datagram into the intake's
+        ``clock()`` passes ``deadline``; sort each datagram into the intake's
         per-peer queues. Returns how many datagrams were read. The first read of
         each call also collects the kernel's count of datagrams it dropped on this
         socket (SO_RXQ_OVFL)."""
@@ -261,7 +261,7 @@ class UdpLink:
             c.bytes_in += n
             if sort(buf, n, addr):
                 c.datagrams_decoded += 1
-            if deadline is not None and not count & 31 and wall() > deadline:
+            if deadline is not None and not count & 31 and clock() > deadline:
                 break
         c.datagrams_in += got
         drops = intake.drops
@@ -270,9 +270,9 @@ class UdpLink:
         return count
 
     def take(self, now_s: float | None = None, deadline: float | None = None,
-             wall: Callable[[], float] = time.perf_counter) -> list[tuple[Address, mavlink2.MAVLink_message]]:
+             clock: Callable[[], float] = time.thread_time) -> list[tuple[Address, mavlink2.MAVLink_message]]:
         """The costly stage: decode what the intake serves now (round-robin over
-        peers, within this control period's budget, and until ``wall()`` passes
+        peers, within this control period's budget, and until ``clock()`` passes
         ``deadline`` if one is given; ``now_s`` None: everything queued), write
         it to the tlog, remember its senders."""
         intake = self.intake
@@ -283,7 +283,7 @@ class UdpLink:
         if deadline is None:
             return self._decode(intake.serve(now_s))
         out: list[tuple[Address, mavlink2.MAVLink_message]] = []
-        while wall() <= deadline:
+        while clock() <= deadline:
             frames = intake.serve(now_s, TAKE_CHUNK)
             if not frames:
                 break
@@ -301,7 +301,7 @@ class UdpLink:
                 drops[DropReason.UNDECODABLE] += 1
                 continue
             if tlog is not None:
-                tlog.write(frame, self._wall_clock())
+                tlog.write(frame, self._work_clock())
             self._remember(addr)
             out.append((addr, msg))
         self.counters.frames_in += len(out)
@@ -324,11 +324,12 @@ class UdpLink:
     def receive(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL) -> tuple[list[tuple[Address, mavlink2.MAVLink_message]], int]:
         """Read (at most max_datagrams) and decode everything queued, without the
         per-period budget: for scripts and tests that drive a link by hand. The
-        second value is how many pieces this call dropped as bad."""
-        before = self.intake.drops.dropped - self.intake.drops[DropReason.SHED]
+        second value is how many corrupted or unknown pieces this call dropped."""
+        drops = self.intake.drops
+        before = drops.corrupted + drops[DropReason.UNKNOWN_MESSAGE]
         self.read(max_datagrams)
         out = self.take(None)
-        return out, self.intake.drops.dropped - self.intake.drops[DropReason.SHED] - before
+        return out, drops.corrupted + drops[DropReason.UNKNOWN_MESSAGE] - before
 
     def _remember(self, addr: Address) -> None:
         if addr == self.destination:
@@ -354,7 +355,7 @@ class UdpLink:
             frame = self.framer.frame(msg)
         self.counters.frames_out += 1
         if self._tlog is not None:
-            self._tlog.write(frame, self._wall_clock())
+            self._tlog.write(frame, self._work_clock())
         return frame
 
     def destinations(self) -> list[Address]:
@@ -424,7 +425,7 @@ class UdpLink:
         pieces = split_frames(frames)
         if self._tlog is not None:
             for piece in pieces:
-                self._tlog.write(piece, self._wall_clock())
+                self._tlog.write(piece, self._work_clock())
         for piece in pieces:
             self.queue_frames(piece)
         return True
@@ -607,21 +608,13 @@ class VehicleEndpoint:
             return True
         return False
 
-    def receive(self, link: UdpLink, now_s: float, max_datagrams: int, deadline: float | None = None) -> int:
-        """Read what one of this endpoint's links has (at most max_datagrams, until
-        the wall ``deadline``), then serve it; returns how many datagrams that took
-        from the socket."""
-        read = link.read(max_datagrams, deadline)
-        self.serve(link, now_s)
-        return read
-
     def serve(self, link: UdpLink, now_s: float, deadline: float | None = None,
-              wall: Callable[[], float] = time.perf_counter) -> bool:
+              clock: Callable[[], float] = time.thread_time) -> bool:
         """The costly stage of one link: decode and handle this control period's
-        share of its queued frames (intake.Intake.serve; until the wall
-        ``deadline``, if given); the replies to all of it leave together, after
-        it. Whether anything was handled."""
-        messages = link.take(now_s, deadline, wall)
+        share of its queued frames (intake.Intake.serve; until ``clock()``
+        passes ``deadline``, if given); the replies to all of it leave
+        together, after it. Whether anything was handled."""
+        messages = link.take(now_s, deadline, clock)
         for addr, msg in messages:
             self._queue(self.node.handle(msg, now_s, Peer(link.name, addr)))
         self.flush()
@@ -743,7 +736,7 @@ class MavlinkBridge:
         self._next_first = 0            # where the next poll starts reading ready sockets
         self._waiting: dict[tuple[int, UdpLink], None] = {}   # links with frames queued, in serving order
         self._backlog_s: float | None = None   # when their next share is due (the next control period)
-        self._wall = work_clock                # measures the input work (INPUT_SHARE)
+        self._work = work_clock                # measures the input work (INPUT_SHARE)
         self._tokens_s = INPUT_BURST_S         # CPU time input work may still take now
         self._tokens_at = time.monotonic()     # when the allowance was last refilled (wall)
         for i in range(len(self.endpoints)):
@@ -869,8 +862,8 @@ class MavlinkBridge:
             if self._input_wait() > 0.0:      # no input work left for now: look again next period
                 self._backlog_s = min(link.intake.next_period_s(now) for _, link in self._waiting)
             else:
-                wall = self._wall
-                started = None if wall is None else wall()
+                work = self._work
+                started = None if work is None else work()
                 self._serve(now, None if started is None else started + self._tokens_s)
                 if started is not None:
                     self._spend(started)
@@ -893,18 +886,18 @@ class MavlinkBridge:
         if not ready:
             return False
         now = sim.time_s
-        wall = self._wall
-        started = None if wall is None else wall()
+        work = self._work
+        started = None if work is None else work()
         deadline = None if started is None else started + self._tokens_s
         budget = MAX_DATAGRAMS_PER_POLL
         first = self._next_first % len(ready)
         waiting = self._waiting
         served = 0
         for k in range(len(ready)):
-            if budget <= 0 or (k and deadline is not None and wall() > deadline):
+            if budget <= 0 or (k and deadline is not None and work() > deadline):
                 break
             i, link = ready[(first + k) % len(ready)][0].data
-            budget -= link.read(budget, deadline, wall)
+            budget -= link.read(budget, deadline, work)
             if link.intake.has_waiting():
                 waiting[(i, link)] = None
             served += 1
@@ -917,7 +910,7 @@ class MavlinkBridge:
 
     def _input_wait(self) -> float:
         """Refill the input work's allowance; how long (wall) until some is back."""
-        if self._wall is None:
+        if self._work is None:
             return 0.0
         now = time.monotonic()
         self._tokens_s = min(INPUT_BURST_S, self._tokens_s + (now - self._tokens_at) * INPUT_SHARE)
@@ -928,21 +921,21 @@ class MavlinkBridge:
         return (0.5 * INPUT_BURST_S - self._tokens_s) / INPUT_SHARE
 
     def _spend(self, started: float) -> None:
-        """Input work began at wall time ``started``: take it from the allowance
-        (which the same wall time refills at INPUT_SHARE)."""
-        self._tokens_s -= self._wall() - started
+        """Input work began at ``started`` (work clock): take its CPU time from the
+        allowance (which wall time refills at INPUT_SHARE)."""
+        self._tokens_s -= self._work() - started
 
     def _serve(self, now: float, deadline: float | None = None) -> None:
-        """The costly stage of every link with frames waiting (until the wall
-        ``deadline``), then their events."""
+        """The costly stage of every link with frames waiting (until the work
+        clock passes ``deadline``), then their events."""
         waiting = self._waiting
         touched: dict[int, None] = {}
-        wall = self._wall
+        work = self._work
         for key in list(waiting):
-            if deadline is not None and wall() > deadline:
+            if deadline is not None and work() > deadline:
                 break
             i, link = key
-            self.endpoints[i].serve(link, now, deadline, wall)
+            self.endpoints[i].serve(link, now, deadline, work)
             touched[i] = None
             if not link.intake.has_waiting():
                 del waiting[key]
