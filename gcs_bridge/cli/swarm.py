@@ -308,9 +308,11 @@ def _summary(count: int, workers: int, results: dict[int, dict], wall_s: float) 
     mav_out = sum(r["mavlink"].get("out", 0) for r in rs)
     bad = sum(r["mavlink"].get("bad", 0) for r in rs)
     foreign = sum(r["mavlink"].get("foreign", 0) for r in rs)
+    shed = sum(r["mavlink"].get("shed", 0) for r in rs)                  # input over the per-peer bound
+    kernel_drops = sum(r["mavlink"].get("kernel_drops", 0) for r in rs)  # lost in the sockets' buffers
     rtf = sim / run_wall if run_wall > 0 else 0.0
     cpu_pct = 100.0 * cpu / run_wall if run_wall > 0 else 0.0
     print(f"mavquad swarm: {count} vehicles on {workers} workers, sim {sim:.2f} s in {run_wall:.2f} s wall "
           f"(real-time factor {rtf:.2f}, cpu {cpu_pct:.0f}%, stalls {stalls}); "
-          f"mavlink in={mav_in} out={mav_out} bad={bad} foreign={foreign}; "
+          f"mavlink in={mav_in} out={mav_out} bad={bad} foreign={foreign} shed={shed} kernel_drops={kernel_drops}; "
           f"workers reporting {len(rs)}/{workers}; {wall_s:.1f} s in all", flush=True)

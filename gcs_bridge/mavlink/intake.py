@@ -15,8 +15,11 @@ two stages, and only the second one is bounded:
    and a CRC that does not match with the message's CRC_EXTRA (fastcrc, as
    :mod:`gcs_bridge.mavlink.framing` uses it) are each counted under their own
    :class:`DropReason` and dropped. Then the link's :data:`FrameFilter`, if
-   any, sees each well-formed frame (the one place where frames of a link that
-   signs are checked for a signature). About a microsecond or two a datagram:
+   any, sees each well-formed frame, whole and with its signature: the one
+   place to drop frames before any decode or tlog write, e.g. unsigned ones
+   while signing is on (set ``Intake.frame_filter``, or pass ``frame_filter``
+   to the link; return ``DropReason.REJECTED`` to drop and count a frame).
+   About two microseconds a datagram:
    reading everything keeps the kernel's buffer empty, so the kernel never
    drops a good client's datagram because of someone else's junk.
 2. **Queue** per peer (source address). Each peer's well-formed frames wait in
