@@ -104,10 +104,6 @@ class DropCounts:
     def __getitem__(self, reason: DropReason) -> int:
         return self.counts[reason]
 
-    def add(self, other: DropCounts) -> None:
-        for i, n in enumerate(other.counts):
-            self.counts[i] += n
-
     @property
     def corrupted(self) -> int:
         c = self.counts
@@ -117,9 +113,6 @@ class DropCounts:
     def dropped(self) -> int:
         """Everything not handled, except frames for another system (not ours to handle)."""
         return sum(self.counts) - self.counts[DropReason.FOREIGN]
-
-    def as_dict(self) -> dict[str, int]:
-        return {r.name.lower(): self.counts[r] for r in DropReason}
 
 
 class DropTotals:
@@ -140,9 +133,6 @@ class DropTotals:
     @property
     def dropped(self) -> int:
         return sum(p.dropped for p in self.parts)
-
-    def as_dict(self) -> dict[str, int]:
-        return {r.name.lower(): self[r] for r in DropReason}
 
 
 # A link's check of each well-formed frame before it is queued: None to keep the
