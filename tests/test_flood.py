@@ -216,3 +216,38 @@ def test_a_corrupted_header_byte_never_lets_a_frame_through(flip):
     b[flip] ^= 0x01
     drops = [0] * len(DropReason)
     assert sort_frames(bytes(b), len(b), 1, drops) == [] and sum(drops) >= 1
+
+
+def test_datagrams_the_kernel_drops_are_counted_and_reported():
+    """More than the socket's buffer holds arrives before the vehicle reads: the
+    kernel drops the rest, and its count (SO_RXQ_OVFL) reaches the intake, the
+    summary line and SYS_STATUS errors_count3. Every datagram is either read
+    or counted as dropped."""
+    vehicle = Vehicle()
+    bridge = MavlinkBridge.open(vehicle, TelemetryContext(sysid=1, instance=32), default_link_plans(32),
+                                work_clock=None)
+    flooder = _udp()
+    api = bridge.links["api"]
+    try:
+        buffer_bytes = api._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        junk = b"\x00" * 1000
+        sent = 3 * buffer_bytes // len(junk)              # three buffers' worth, unread
+        for _ in range(sent):
+            flooder.sendto(junk, api.bound)
+        for _ in range(100):                              # bounded: a poll reads MAX_DATAGRAMS_PER_POLL
+            if not bridge.poll(vehicle, 0.0):
+                break
+        # the kernel stamps its count on each datagram it queues: the next one after the drops carries them
+        flooder.sendto(junk, api.bound)
+        sent += 1
+        for _ in range(10):
+            if bridge.poll(vehicle, 0.0):
+                break
+        kernel = api.intake.drops[DropReason.KERNEL]
+        assert kernel > 0 and api.counters.datagrams_in + kernel == sent
+        assert api.intake.drops[DropReason.BAD_MAGIC] == api.counters.datagrams_in
+        assert f"kernel_drops={kernel}" in bridge.summary()
+        assert bridge.node.links["api"].encode_now("SYS_STATUS").errors_count3 == min(kernel, 65535)
+    finally:
+        flooder.close()
+        bridge.close()

@@ -226,7 +226,9 @@ class UdpLink:
         ``clock()`` passes ``deadline``; sort each datagram into the intake's
         per-peer queues. Returns how many datagrams were read. The first read of
         each call also collects the kernel's count of datagrams it dropped on this
-        socket (SO_RXQ_OVFL)."""
+        socket (SO_RXQ_OVFL). The kernel stamps that count on each datagram as it
+        queues it, so drops are counted once a datagram queued after them is read:
+        late by at most one socket buffer, never lost."""
         sock, buf, intake, c = self._sock, self._buf, self.intake, self.counters
         sort, recv_into = intake.sort, sock.recvfrom_into
         count = got = 0
