@@ -251,3 +251,21 @@ def test_datagrams_the_kernel_drops_are_counted_and_reported():
     finally:
         flooder.close()
         bridge.close()
+
+
+def test_the_flood_benchmark_runs_and_reports_drops_by_reason():
+    """tools/bench_flood.py end to end, briefly: a real vehicle, a real flooder
+    process and the client. Only that it runs and counts; its figures are for
+    people, never asserted."""
+    import re
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    out = subprocess.run([sys.executable, str(REPO / "tools" / "bench_flood.py"), "--seconds", "1", "--rate", "2000",
+                          "--instance", "33"], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    assert "real-time factor" in out.stdout and "ATTITUDE" in out.stdout
+    drops = dict(re.findall(r"(\w+)=(\d+)", out.stdout.split("drops by reason:")[1].splitlines()[0]))
+    assert int(drops["bad_crc"]) > 0 and int(drops["bad_length"]) > 0 and int(drops["bad_magic"]) > 0

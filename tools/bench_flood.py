@@ -180,7 +180,8 @@ def one_round(args, seed: int) -> dict:
     dest = ("127.0.0.1", a.api_bind)
     rtts: list[float] = []
     attitude = 0
-    sent_setpoints = 0
+    sent_setpoints = 0          # during the flood
+    sent_in_all = 0             # over the whole run, against the vehicle's count of applied ones
     flooders: list[subprocess.Popen] = []
     try:
         t0 = time.monotonic()
@@ -212,6 +213,7 @@ def one_round(args, seed: int) -> dict:
                 stamp = time.monotonic_ns()
                 client.sendto(_setpoint(mav, a.sysid), dest)
                 client.sendto(M.MAVLink_timesync_message(0, stamp).pack(mav), dest)
+                sent_in_all += 1
                 if flooders and flood_end is None:
                     sent_setpoints += 1
                 next_sp += SETPOINT_PERIOD_S
@@ -248,7 +250,8 @@ def one_round(args, seed: int) -> dict:
         "flooder_cpu_percent": 100.0 * sum(r.get("cpu_s", 0.0) for r in reports) / flood_wall if flood_wall else 0.0,
         "rtf": summary.get("rtf", float("nan")), "stalls": summary.get("stalls", -1),
         "attitude_hz": attitude / flood_wall if flood_wall else 0.0,
-        "setpoints_sent": sent_setpoints, "setpoints_applied": c.get("setpoints", -1),
+        "setpoints_sent": sent_setpoints, "setpoints_sent_in_all": sent_in_all,
+        "setpoints_applied": c.get("setpoints", -1),
         "rtt_median_ms": 1e3 * statistics.median(rtts) if rtts else float("nan"),
         "rtt_p90_ms": 1e3 * statistics.quantiles(rtts, n=10)[-1] if len(rtts) >= 10 else float("nan"),
         "within_period_percent": 100.0 * sum(r <= CONTROL_PERIOD_S for r in rtts) / max(1, sent_setpoints),
@@ -288,9 +291,10 @@ def main() -> int:
     print(f"real-time factor {med('rtf'):.3f}, stalls {med('stalls'):.0f}, vehicle CPU {med('vehicle_cpu_percent'):.0f}% "
           f"of a core during the flood")
     print(f"ATTITUDE {med('attitude_hz'):.1f} Hz of {ATTITUDE_NOMINAL_HZ:.0f} ({100 * med('attitude_hz') / ATTITUDE_NOMINAL_HZ:.0f}%)")
-    print(f"setpoints: {med('setpoints_sent'):.0f} sent during the flood, {med('setpoints_applied'):.0f} applied in the "
-          f"whole run; round trip median {med('rtt_median_ms'):.2f} ms, p90 {med('rtt_p90_ms'):.2f} ms, "
-          f"{med('within_period_percent'):.0f}% within one control period ({CONTROL_PERIOD_S * 1e3:.0f} ms)")
+    print(f"setpoints: {med('setpoints_applied'):.0f} applied of {med('setpoints_sent_in_all'):.0f} sent in the whole "
+          f"run; of the {med('setpoints_sent'):.0f} sent during the flood, round trip median "
+          f"{med('rtt_median_ms'):.2f} ms, p90 {med('rtt_p90_ms'):.2f} ms, {med('within_period_percent'):.0f}% "
+          f"within one control period ({CONTROL_PERIOD_S * 1e3:.0f} ms)")
     drops = results[len(results) // 2]["drops"]
     print("drops by reason: " + " ".join(f"{k}={v}" for k, v in drops.items())
           + f"; frames handled {results[len(results) // 2]['handled']}")
