@@ -132,9 +132,9 @@ class MavlinkNode:
     ) -> None:
         """``messages``: a cache shared with the vehicle's other senders (the zenoh
         mirror), built on this same ``ctx``; by default the node has its own.
-        ``drops``: what the vehicle's links dropped before decoding (intake), for SYS_STATUS.
         ``shared``: per link name, a schedule shared with other vehicles (whose
-        streams someone else sends; see the module docstring)."""
+        streams someone else sends; see the module docstring).
+        ``drops``: what the vehicle's links dropped before decoding (intake), for SYS_STATUS."""
         if messages is not None and messages.ctx != ctx:
             raise ValueError("the shared MessageCache must be built on the node's TelemetryContext")
         self.vehicle = vehicle

@@ -44,8 +44,10 @@ class CommStats:
     """Link health the vehicle reports about itself in SYS_STATUS.
 
     errors_comm: datagrams or frames we could not use (bad CRC, truncated,
-    unknown message); drop_rate_comm: the same as a share of all received
-    frames, in centi-percent (0..10000) as MAVLink defines it.
+    unknown message); drop_rate_comm: everything dropped (those, and input
+    shed or lost in the socket) as a share of all that arrived, in
+    centi-percent (0..10000) as MAVLink defines it; errors_count1..4: the
+    drops by reason (gcs_bridge.mavlink.intake).
     """
 
     errors_comm: int = 0
