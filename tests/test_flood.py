@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as M
 
 from gcs_bridge.mavlink.intake import (
     FRAMES_PER_PERIOD,
-    MAX_PEERS,
+    MAX_WAITING_PEERS,
     PER_PEER_FRAMES,
     PERIOD_S,
     DropReason,
@@ -139,10 +139,10 @@ def test_round_robin_gives_each_peer_one_turn_before_anyone_a_second():
 
 
 def test_new_peers_beyond_the_bound_are_shed_while_the_others_wait():
-    intake = Intake(1, max_peers=MAX_PEERS)
-    for i in range(MAX_PEERS + 10):
+    intake = Intake(1, max_peers=MAX_WAITING_PEERS)
+    for i in range(MAX_WAITING_PEERS + 10):
         intake.sort(HB, len(HB), ("127.0.0.1", 42000 + i))
-    assert intake.waiting == MAX_PEERS and intake.drops[DropReason.SHED] == 10
+    assert intake.waiting == MAX_WAITING_PEERS and intake.drops[DropReason.SHED] == 10
 
 
 def test_a_frame_filter_sees_every_well_formed_frame_once_and_its_verdict_is_counted():

@@ -72,7 +72,7 @@ Address = tuple[str, int]
 PERIOD_S = 1.0 / 250.0
 FRAMES_PER_PERIOD = 16     # decoded and handled per link and control period: 4 000 frames/s at 1x
 PER_PEER_FRAMES = 64       # frames one peer may have waiting
-MAX_PEERS = 64             # peers with frames waiting, per link
+MAX_WAITING_PEERS = 64     # peers with frames waiting, per link
 MAX_BAD_PER_DATAGRAM = 4   # resyncs inside one datagram; the rest of it is one more bad piece
 
 
@@ -271,7 +271,7 @@ class Intake:
     fairly within a per-period budget. See the module docstring."""
 
     def __init__(self, sysid: int, *, drops: DropCounts | None = None, frames_per_period: int = FRAMES_PER_PERIOD,
-                 per_peer: int = PER_PEER_FRAMES, max_peers: int = MAX_PEERS, period_s: float = PERIOD_S,
+                 per_peer: int = PER_PEER_FRAMES, max_peers: int = MAX_WAITING_PEERS, period_s: float = PERIOD_S,
                  frame_filter: FrameFilter | None = None, tracked_peers: int = 64,
                  per_peer_share: int | None = None) -> None:
         if frames_per_period < 1 or per_peer < 1 or max_peers < 1 or not period_s > 0.0:
