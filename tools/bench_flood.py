@@ -13,12 +13,14 @@ hostile datagrams at --rate datagrams/s for --seconds (or --datagrams in all):
 
 The client streams SET_POSITION_TARGET_LOCAL_NED at 50 Hz, each followed by a
 TIMESYNC whose answer gives the round trip through the same input path (an
-upper bound on how long a setpoint waits before it is applied), and counts the
-ATTITUDE it receives (the API link streams it at 50 Hz).
+upper bound on how long a setpoint waits before it is applied; a TIMESYNC
+answered means the setpoint before it was handled too, as one peer's frames
+are served in order), and counts the ATTITUDE it receives (the API link
+streams it at 50 Hz).
 
 Printed (measured on whatever else the machine is doing; say so when quoting):
 the vehicle's real-time factor and stalls from its own summary line, ATTITUDE
-rate against nominal, setpoints applied (the vehicle's count) against sent, the
+rate against nominal, the share of the client's setpoints answered, the
 round-trip median / 90th percentile and the share within one control period,
 the vehicle's CPU during the flood, the flooders' achieved rate and CPU, the
 vehicle's drops by reason (the summary line's counters) and its RSS before and
@@ -255,6 +257,7 @@ def one_round(args, seed: int) -> dict:
         "rtt_median_ms": 1e3 * statistics.median(rtts) if rtts else float("nan"),
         "rtt_p90_ms": 1e3 * statistics.quantiles(rtts, n=10)[-1] if len(rtts) >= 10 else float("nan"),
         "within_period_percent": 100.0 * sum(r <= CONTROL_PERIOD_S for r in rtts) / max(1, sent_setpoints),
+        "answered_percent": 100.0 * len(rtts) / max(1, sent_setpoints),
         "vehicle_cpu_percent": 100.0 * (cpu_after - cpu_before) / flood_wall if flood_wall else 0.0,
         "rss_before_mb": rss_before / 1024, "rss_after_mb": rss_after / 1024,
         "drops": {k: c.get(k, 0) for k in ("bad_magic", "bad_length", "bad_crc", "unknown", "foreign", "shed",
@@ -291,10 +294,11 @@ def main() -> int:
     print(f"real-time factor {med('rtf'):.3f}, stalls {med('stalls'):.0f}, vehicle CPU {med('vehicle_cpu_percent'):.0f}% "
           f"of a core during the flood")
     print(f"ATTITUDE {med('attitude_hz'):.1f} Hz of {ATTITUDE_NOMINAL_HZ:.0f} ({100 * med('attitude_hz') / ATTITUDE_NOMINAL_HZ:.0f}%)")
-    print(f"setpoints: {med('setpoints_applied'):.0f} applied of {med('setpoints_sent_in_all'):.0f} sent in the whole "
-          f"run; of the {med('setpoints_sent'):.0f} sent during the flood, round trip median "
-          f"{med('rtt_median_ms'):.2f} ms, p90 {med('rtt_p90_ms'):.2f} ms, {med('within_period_percent'):.0f}% "
-          f"within one control period ({CONTROL_PERIOD_S * 1e3:.0f} ms)")
+    print(f"client: {med('setpoints_sent'):.0f} setpoints sent during the flood, {med('answered_percent'):.0f}% "
+          f"answered (their TIMESYNC), round trip median {med('rtt_median_ms'):.2f} ms, p90 "
+          f"{med('rtt_p90_ms'):.2f} ms, {med('within_period_percent'):.0f}% within one control period "
+          f"({CONTROL_PERIOD_S * 1e3:.0f} ms); the vehicle accepted {med('setpoints_applied'):.0f} setpoints in the "
+          f"run (the flood's valid ones too) of the client's {med('setpoints_sent_in_all'):.0f}")
     drops = results[len(results) // 2]["drops"]
     print("drops by reason: " + " ".join(f"{k}={v}" for k, v in drops.items())
           + f"; frames handled {results[len(results) // 2]['handled']}")
