@@ -48,11 +48,13 @@ HB = frame(M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 
 PARAM_READ = frame(M.MAVLink_param_request_read_message(1, 1, b"MPC_XY_VEL_MAX", -1))
 
 
-def junk_mix(rng: random.Random, count: int) -> tuple[list[bytes], dict[DropReason, int]]:
-    """``count`` hostile datagrams, one of each kind in turn, and how many of each
-    reason the sort must count."""
+def junk_mix(rng: random.Random, count: int, sysid: int = 1) -> tuple[list[bytes], dict[DropReason, int]]:
+    """``count`` hostile datagrams for a vehicle of ``sysid``, one of each kind in
+    turn, and how many of each reason the sort must count."""
     kinds = []
     expect = dict.fromkeys(DropReason, 0)
+    ours = setpoint(target=sysid)
+    param_read = frame(M.MAVLink_param_request_read_message(sysid, 1, b"MPC_XY_VEL_MAX", -1))
     for i in range(count):
         k = i % 5
         if k == 0:                                     # random bytes that start no frame
@@ -60,18 +62,18 @@ def junk_mix(rng: random.Random, count: int) -> tuple[list[bytes], dict[DropReas
             d = d.replace(b"\xfd", b"\x00").replace(b"\xfe", b"\x00")
             expect[DropReason.BAD_MAGIC] += 1
         elif k == 1:                                   # truncated
-            d = setpoint()[: rng.randrange(1, 40)]
+            d = ours[: rng.randrange(1, 40)]
             expect[DropReason.BAD_LENGTH] += 1
         elif k == 2:                                   # a flipped CRC byte
-            b = bytearray(setpoint())
+            b = bytearray(ours)
             b[-1] ^= 0x5A
             d = bytes(b)
             expect[DropReason.BAD_CRC] += 1
         elif k == 3:                                   # well-formed, for another system
-            d = setpoint(target=7)
+            d = setpoint(target=sysid % 250 + 3)
             expect[DropReason.FOREIGN] += 1
         else:                                          # well-formed and ours: valid-CRC junk, the costly kind
-            d = PARAM_READ
+            d = param_read
         kinds.append(d)
     return kinds, expect
 
@@ -269,3 +271,37 @@ def test_the_flood_benchmark_runs_and_reports_drops_by_reason():
     assert "real-time factor" in out.stdout and "ATTITUDE" in out.stdout
     drops = dict(re.findall(r"(\w+)=(\d+)", out.stdout.split("drops by reason:")[1].splitlines()[0]))
     assert int(drops["bad_crc"]) > 0 and int(drops["bad_length"]) > 0 and int(drops["bad_magic"]) > 0
+
+
+def test_a_pymavlink_client_gets_every_ack_from_a_real_vehicle_while_junk_floods_its_port(mavquad_vehicle):
+    """``mavquad run`` in its own process; a pymavlink client asks for
+    AUTOPILOT_VERSION ten times while another socket sends junk and valid-CRC
+    frames to the same port between the requests. Every request is answered,
+    and the vehicle's summary line counts the junk by reason."""
+    from pymavlink import mavutil
+
+    v = mavquad_vehicle(instance=34, speed=1)
+    conn = mavutil.mavlink_connection(v.api_udpout, source_system=245, source_component=190, dialect="common")
+    flooder = _udp()
+    rng = random.Random(4)
+    junk, expect = junk_mix(rng, 500, v.sysid)
+    try:
+        acks = 0
+        for request in range(10):
+            for d in junk[request * 50:(request + 1) * 50]:
+                flooder.sendto(d, ("127.0.0.1", v.api_port))
+            conn.mav.command_long_send(v.sysid, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
+                                       M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+            ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=5.0)   # bounded
+            while ack is not None and ack.command != M.MAV_CMD_REQUEST_MESSAGE:
+                ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=5.0)
+            acks += ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+        assert acks == 10
+    finally:
+        flooder.close()
+        conn.close()
+    code, out = v.stop()
+    summary = [line for line in out.splitlines() if "real-time factor" in line][-1]
+    counts = {k: int(n) for k, n in (item.split("=") for item in summary.split("; ")[1].split()[1:] if "=" in item)}
+    for reason in (DropReason.BAD_MAGIC, DropReason.BAD_LENGTH, DropReason.BAD_CRC, DropReason.FOREIGN):
+        assert counts[reason.name.lower()] == expect[reason], reason.name
