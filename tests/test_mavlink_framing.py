@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.framing import Framer, truncate, wire_format
 from gcs_bridge.mavlink.link import LinkPlan, UdpLink
+from gcs_bridge.mavlink.signing import Signing
 
 INT_RANGES = {
     "int8_t": (-(2**7), 2**7 - 1), "uint8_t": (0, 2**8 - 1),
@@ -108,16 +109,16 @@ def test_an_all_zero_payload_keeps_one_byte_and_frames_decode():
     assert back.get_type() == "ATTITUDE" and back.roll == 0.0
 
 
-def test_a_link_frames_with_its_framer_and_a_signing_link_with_pymavlink():
-    link = UdpLink(LinkPlan("test", ("127.0.0.1", 0), None), sysid=9)
+def test_a_link_frames_with_its_framer_and_signs_once_its_vehicle_has_a_key():
+    signing = Signing(wall_clock=lambda: 1.7e9)
+    link = UdpLink(LinkPlan("test", ("127.0.0.1", 0), None), sysid=9, signing=signing, link_id=1)
     try:
         hb = mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
         assert [link.pack(hb) for _ in range(3)] == pymavlink_frames([hb] * 3, 9, 1, 0)
-        link._mav.signing.secret_key = bytes(range(32))   # signing is pymavlink's (not configurable yet)
-        link._mav.signing.link_id = 1
-        link._mav.signing.sign_outgoing = True
+        signing.setup(bytes(range(32)), 0)
         signed = link.pack(hb)
         assert signed[2] & mavlink2.MAVLINK_IFLAG_SIGNED and signed[4] == 3 and len(signed) == 21 + 13
-        assert link.framer.seq == 4 and link.pack(hb)[4] == 4          # one sequence across both paths
+        assert signed[-13] == 1                                        # the link's id
+        assert link.framer.seq == 4 and link.pack(hb)[4] == 4          # one sequence, signed or not
     finally:
         link.close()

@@ -14,8 +14,9 @@ second per vehicle, so :class:`Framer` builds the same bytes directly:
 
 pymavlink's generated dialect stays the only source of message definitions
 (ids, field order, formats, CRC extras); tests pin the bytes to ``pack()``'s
-for every message class. Signing is not done here: a signing link keeps
-pymavlink's path. ``frame_payload`` frames a payload that was packed elsewhere
+for every message class. On a link that signs (``signing`` set and active:
+:mod:`gcs_bridge.mavlink.signing`) each frame gets the signed flag and its
+13-byte signature, with the link's ``link_id``. ``frame_payload`` frames a payload that was packed elsewhere
 (the swarm's batch encoder packs payloads for many vehicles at once).
 """
 
@@ -29,6 +30,7 @@ from fastcrc.crc16 import mcrf4xx
 from pymavlink.dialects.v20 import common as mavlink2
 
 MAGIC_V2 = 0xFD
+INCOMPAT_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 HEADER = struct.Struct("<BBBBBBBHB")     # magic, len, incompat, compat, seq, sysid, compid, msgid (24 bits)
 HEADER_LEN = HEADER.size                 # 10
 CHECKSUM = struct.Struct("<H")
@@ -86,16 +88,22 @@ def truncate(payload: bytes) -> bytes:
 class Framer:
     """One link's outgoing MAVLink 2 frames: its system and component ids and
     its sequence number (``seq``, the next frame's; the batch encoder reads and
-    advances it for the frames it builds for this link)."""
+    advances it for the frames it builds for this link). ``signing``: the
+    vehicle's signing state (frames are signed while it has a key), with this
+    link's ``link_id``."""
 
-    __slots__ = ("sysid", "compid", "seq")
+    __slots__ = ("sysid", "compid", "seq", "signing", "link_id")
 
-    def __init__(self, sysid: int, compid: int, seq: int = 0) -> None:
+    def __init__(self, sysid: int, compid: int, seq: int = 0, *, signing=None, link_id: int = 0) -> None:
         if not (0 <= sysid <= 255 and 0 <= compid <= 255):
             raise ValueError(f"sysid and compid are bytes, got {sysid}, {compid}")
+        if not 0 <= link_id <= 255:
+            raise ValueError(f"a link id is a byte, got {link_id}")
         self.sysid = sysid
         self.compid = compid
         self.seq = seq & 0xFF
+        self.signing = signing
+        self.link_id = link_id
 
     def frame(self, msg: mavlink2.MAVLink_message) -> bytes:
         """The frame pymavlink's ``msg.pack`` would give with this link's ids and
@@ -112,6 +120,12 @@ class Framer:
             payload = payload.rstrip(b"\x00") or b"\x00"
         seq = self.seq
         self.seq = (seq + 1) & 0xFF
-        head = HEADER.pack(MAGIC_V2, len(payload), 0, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16)
+        signing = self.signing
+        signed = signing is not None and signing.key is not None
+        head = HEADER.pack(MAGIC_V2, len(payload), INCOMPAT_SIGNED if signed else 0, 0, seq, self.sysid, self.compid,
+                           msgid & 0xFFFF, msgid >> 16)
         body = head + payload
-        return body + CHECKSUM.pack(mcrf4xx(body[1:] + crc_extra))
+        frame = body + CHECKSUM.pack(mcrf4xx(body[1:] + crc_extra))
+        if signed:
+            return frame + signing.signature(frame, self.link_id)
+        return frame

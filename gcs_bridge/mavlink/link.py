@@ -63,7 +63,8 @@ from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
-from gcs_bridge.mavlink.routing import drop_foreign_frames
+from gcs_bridge.mavlink.routing import INCOMPAT_SIGNED, SIGNATURE_LEN, drop_foreign_frames
+from gcs_bridge.mavlink.signing import Signing, carries_key, mark_signed, screen_datagram
 from gcs_bridge.mavlink.telemetry import (
     DEFAULT_HOME,
     GCS_RATES_HZ,
@@ -145,6 +146,14 @@ class LinkCounters:
     datagrams_out: int = 0   # sendto calls that succeeded (a bundle of frames each)
     send_errors: int = 0
     receive_errors: int = 0
+    # MAVLink 2 signing (gcs_bridge.mavlink.signing): frames cut out before any decode
+    unsigned_in: int = 0     # unsigned (or MAVLink 1) and not on the allow-list
+    badsig_in: int = 0       # signed with another key, or altered
+    replayed_in: int = 0     # timestamp not newer than its stream's
+
+    @property
+    def signing_rejected(self) -> int:
+        return self.unsigned_in + self.badsig_in + self.replayed_in
 
 
 class UdpLink:
@@ -156,7 +165,12 @@ class UdpLink:
         compid: int = mavlink2.MAV_COMP_ID_AUTOPILOT1,
         tlog: TlogWriter | None = None,
         wall_clock: Callable[[], float] = time.time,
+        signing: Signing | None = None,
+        link_id: int = 0,
     ) -> None:
+        """``signing``: the vehicle's signing state, shared by its links (each
+        with its own ``link_id``); while it has a key, frames out are signed and
+        frames in are screened."""
         host, port = plan.bind
         if port in RESERVED_PORTS:
             raise ValueError(f"link {plan.name}: port {port} belongs to the ground station/API client; bind another")
@@ -172,8 +186,10 @@ class UdpLink:
         self._sock.setblocking(False)
         self.bound: Address = self._sock.getsockname()
         self.sysid = sysid
-        self.framer = Framer(sysid, compid)      # frames and sequence numbers of everything this link sends
-        self._mav = mavlink2.MAVLink(None, sysid, compid)   # pymavlink's packer, for a link that signs
+        self.signing = signing
+        self.link_id = link_id
+        # frames, sequence numbers (and signatures) of everything this link sends
+        self.framer = Framer(sysid, compid, signing=signing, link_id=link_id)
         self._parsers: dict[Address, mavlink2.MAVLink] = {}
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self._tlog = tlog
@@ -236,13 +252,29 @@ class UdpLink:
                 self.counters.foreign_in += foreign
                 if not data:
                     continue
+            signing = self.signing
+            if signing is not None and signing.key is not None:
+                screened = screen_datagram(data, signing)   # before any decode or tlog write
+                if screened.data is not data:
+                    c = self.counters
+                    c.unsigned_in += screened.unsigned
+                    c.badsig_in += screened.bad_signature
+                    c.replayed_in += screened.replayed
+                    bad_total += screened.unframed
+                    data = screened.data
+                    if not data:
+                        continue
+            else:
+                signing = None
             self.counters.datagrams_decoded += 1
             msgs, bad = self.parse_datagram(data, addr)
             bad_total += bad
             if msgs:
                 self._remember(addr)
                 for m in msgs:
-                    if self._tlog is not None:
+                    if signing is not None:
+                        mark_signed(m)      # get_signed(): verified with the vehicle's key
+                    if self._tlog is not None and not carries_key(m):
                         self._tlog.write(m.get_msgbuf(), self._wall_clock())
                     out.append((addr, m))
         self.counters.frames_in += len(out)
@@ -262,15 +294,9 @@ class UdpLink:
     # ---- send ----------------------------------------------------------------
 
     def pack(self, msg: mavlink2.MAVLink_message) -> bytes:
-        """``msg`` as this link's next frame (framing.Framer; pymavlink's own
-        pack on a link that signs, with the same sequence numbers)."""
-        mav = self._mav
-        if mav.signing.sign_outgoing:
-            mav.seq = self.framer.seq
-            frame = msg.pack(mav)
-            self.framer.seq = (mav.seq + 1) & 0xFF
-        else:
-            frame = self.framer.frame(msg)
+        """``msg`` as this link's next frame (framing.Framer; signed while the
+        vehicle's signing has a key)."""
+        frame = self.framer.frame(msg)
         self.counters.frames_out += 1
         if self._tlog is not None:
             self._tlog.write(frame, self._wall_clock())
@@ -326,6 +352,9 @@ class UdpLink:
         framer, counters = self.framer, self.counters
         framer.seq = (framer.seq + count) & 0xFF
         counters.frames_out += count
+        signing = self.signing
+        if signing is not None and signing.key is not None:
+            frames = signing.sign_frames(frames, self.link_id)
         if self._tlog is None and len(frames) <= MAX_BUNDLE_BYTES:
             if self._pending:
                 self.queue_frames(frames)
@@ -378,11 +407,11 @@ class UdpLink:
 
 
 def split_frames(data: bytes) -> list[bytes]:
-    """Back-to-back unsigned MAVLink 2 frames -> each frame (by its length byte)."""
+    """Back-to-back MAVLink 2 frames -> each frame (by its length byte and signed flag)."""
     out = []
     i, n = 0, len(data)
     while i < n:
-        end = i + FRAME_OVERHEAD + data[i + 1]
+        end = i + FRAME_OVERHEAD + data[i + 1] + (SIGNATURE_LEN if data[i + 2] & INCOMPAT_SIGNED else 0)
         out.append(data[i:end])
         i = end
     return out
@@ -478,17 +507,23 @@ class VehicleEndpoint:
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
         shared: Mapping[str, SharedSchedule] | None = None,
+        signing: Signing | None = None,
     ) -> VehicleEndpoint:
         """Bind every planned link (closing those already open if one fails).
         ``messages``: share encoded messages with the zenoh mirror (see
         MessageCache). ``rate_cap_hz``: no stream of any link faster than this.
         ``shared``: link name -> the swarm's schedule that link follows (its
-        streams are then the batch encoder's to send; see fleet_streams)."""
+        streams are then the batch encoder's to send; see fleet_streams).
+        ``signing``: the vehicle's MAVLink 2 signing (by default none until a
+        SETUP_SIGNING, held in memory); link i of ``plans`` has link id i."""
         links: list[UdpLink] = []
+        signing = Signing() if signing is None else signing
         try:
-            for plan in plans:
-                links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog))
-            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared)
+            for link_id, plan in enumerate(plans):
+                links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog,
+                                     signing=signing, link_id=link_id))
+            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared,
+                               signing=signing)
             if rate_cap_hz is not None:
                 node.cap_stream_rates(rate_cap_hz)
             return cls(vehicle, node, links, tlog=tlog)
@@ -530,9 +565,12 @@ class VehicleEndpoint:
         all of it leave together, after it."""
         c = link.counters
         before = c.datagrams_in + c.receive_errors
+        rejected_before = c.signing_rejected
         messages, bad = link.receive(max_datagrams)
         if bad:
             self.node.note_bad_frames(bad)
+        if c.signing_rejected != rejected_before:
+            self.node.note_rejected_frames(c.signing_rejected - rejected_before)
         for addr, msg in messages:
             self._queue(self.node.handle(msg, now_s, Peer(link.name, addr)))
         self.flush()
@@ -565,6 +603,7 @@ class VehicleEndpoint:
     def close(self) -> None:
         for link in self.links.values():
             link.close()
+        self.node.signing.checkpoint()      # the last timestamp, beside the key
         if self._tlog is not None:
             self._tlog.close()
 
@@ -577,6 +616,7 @@ class SwarmMember:
     ctx: TelemetryContext
     plans: tuple[LinkPlan, ...]
     messages: MessageCache | None = None
+    signing: Signing | None = None    # this vehicle's signing state (its own, even with the swarm's key)
 
     @classmethod
     def for_instance(
@@ -660,9 +700,11 @@ class MavlinkBridge:
         tlog: TlogWriter | None = None,
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
+        signing: Signing | None = None,
     ) -> MavlinkBridge:
         """The bridge of one vehicle (``mavquad run``); see VehicleEndpoint.open."""
-        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz)])
+        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz,
+                                         signing=signing)])
 
     @classmethod
     def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None,
@@ -689,7 +731,7 @@ class MavlinkBridge:
                 shared = {p.name: schedules[p.name].schedule for p in m.plans
                           if p.name in schedules and dict(p.rates_hz) == schedules[p.name].rates}
                 endpoints.append(VehicleEndpoint.open(m.vehicle, m.ctx, m.plans, messages=m.messages,
-                                                      rate_cap_hz=rate_cap_hz, shared=shared))
+                                                      rate_cap_hz=rate_cap_hz, shared=shared, signing=m.signing))
             streams = None
             if schedules:
                 streams = FleetStreams(members[0].vehicle.fleet, endpoints, {n: s.schedule for n, s in schedules.items()})
@@ -804,6 +846,7 @@ class MavlinkBridge:
             "foreign": sum(link.counters.foreign_in for link in links),
             "out": sum(link.counters.frames_out for link in links),
             "send_errors": sum(link.counters.send_errors for link in links),
+            "sig_rejected": sum(link.counters.signing_rejected for link in links),
             "commands": sum(n.commands.counters.received for n in nodes),
             "setpoints": sum(n.offboard.counters.accepted for n in nodes),
             "setpoints_rejected": sum(n.offboard.counters.rejected for n in nodes),

@@ -15,6 +15,14 @@ link may instead follow a :class:`~gcs_bridge.mavlink.telemetry.SharedSchedule`
 that many vehicles share: its streams are then sent by the swarm's batch
 encoder, not by ``on_timer``, until a client changes one of its rates and the
 link continues on a copy of its own.
+
+With MAVLink 2 signing on (:mod:`gcs_bridge.mavlink.signing`) the links hand
+``handle`` only frames signed with the vehicle's key, plus PX4's unsigned
+allow-list (HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION). A message's
+pymavlink ``get_signed()`` says which: True only for a verified signature.
+``node.signing.vouches_for(msg)`` is the test a service that must trust its
+sender uses (the GCS link-loss failsafe: an unsigned HEARTBEAT never counts as
+a ground station while signing is on).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ from gcs_bridge.mavlink.manual import ManualControlService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.params import ParamService
+from gcs_bridge.mavlink.signing import SetupSigningService, Signing
 from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, SharedSchedule, StreamScheduler, TelemetryContext
 from vehicle.interface import Event, Snapshot
 
@@ -58,10 +67,11 @@ class NodeCounters:
     unknown_messages: int = 0  # valid frames of messages this dialect does not know
     unhandled: int = 0         # known messages no service uses (their HEARTBEATs, ...)
     sent: int = 0              # messages handed out (before fan-out to peers)
+    signing_rejected: int = 0  # unsigned, wrong-key or replayed frames the links cut out (signing on)
 
     @property
     def errors(self) -> int:
-        return self.bad_frames + self.unknown_messages
+        return self.bad_frames + self.unknown_messages + self.signing_rejected
 
 
 class LinkState:
@@ -127,8 +137,10 @@ class MavlinkNode:
         param_period_s: float = 0.002,
         messages: MessageCache | None = None,
         shared: Mapping[str, SharedSchedule] | None = None,
+        signing: Signing | None = None,
     ) -> None:
-        """``messages``: a cache shared with the vehicle's other senders (the zenoh
+        """``signing``: the vehicle's MAVLink 2 signing state, which its links
+        share (SETUP_SIGNING changes it). ``messages``: a cache shared with the vehicle's other senders (the zenoh
         mirror), built on this same ``ctx``; by default the node has its own.
         ``shared``: per link name, a schedule shared with other vehicles (whose
         streams someone else sends; see the module docstring)."""
@@ -150,6 +162,8 @@ class MavlinkNode:
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
         self.ftp = FtpService(ctx)
+        self.signing = Signing() if signing is None else signing
+        self.setup_signing = SetupSigningService(self.signing, ctx.sysid, ctx.compid, self.texts)
         self.counters = NodeCounters()
 
     def cap_stream_rates(self, max_hz: float, now_s: float = 0.0) -> None:
@@ -162,6 +176,10 @@ class MavlinkNode:
     def note_bad_frames(self, n: int = 1) -> None:
         """The link layer found bytes it could not use (e.g. a truncated frame)."""
         self.counters.bad_frames += n
+
+    def note_rejected_frames(self, n: int) -> None:
+        """The links cut out frames that signing rejects (SYS_STATUS counts them as errors)."""
+        self.counters.signing_rejected += n
 
     def comm_stats(self) -> CommStats:
         return CommStats.from_counts(self.counters.errors, self.counters.received)
@@ -191,6 +209,8 @@ class MavlinkNode:
             out = self.ftp.handle(msg, now_s, peer)
         elif kind == "TIMESYNC":
             out = self._timesync(msg, now_s, peer)
+        elif kind == "SETUP_SIGNING":
+            out = self.setup_signing.handle(msg, now_s, peer, self.vehicle.snapshot().armed)
         else:
             self.counters.unhandled += 1
             out = []

@@ -1,0 +1,464 @@
+"""MAVLink 2 message signing, as PX4 main does it (``mavlink_sign_control``,
+``MavlinkSigningStorage`` and docs/en/mavlink/message_signing.md).
+
+What it means for the vehicle:
+
+* **A key turns signing on.** With a key, every frame the vehicle sends is
+  signed (one link id per link) and every frame it receives must be signed with
+  the same key, except PX4's unsigned allow-list (:data:`UNSIGNED_ALLOWED`:
+  HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION). Without a key nothing is
+  signed and everything is accepted. An all-zero key is no key (PX4's
+  ``is_enabled``).
+* **Rejected frames** -- unsigned, signed with another key, or replayed -- are
+  cut out of their datagram before any decode and before the tlog sees them
+  (:func:`screen_datagram`), and counted per reason. A frame is replayed when
+  its timestamp is not strictly newer than the last accepted one of its
+  (link id, sysid, compid) stream, or when it opens a new stream more than
+  60 s (:data:`NEW_STREAM_WINDOW`) behind the vehicle's timestamp.
+* **The timestamp** (10 us units since 2015-01-01) of a signed frame is
+  max(wall clock, last + 1, the newest accepted): monotonic, never simulated
+  time. It is kept beside the key (``<key file>.timestamp``), written at
+  start, on SETUP_SIGNING and at a clean exit, and read back as a floor.
+* **SETUP_SIGNING** (:class:`SetupSigningService`) is accepted on any link,
+  only for this vehicle (or broadcast), never while armed; once a key exists it
+  must itself be signed with it (the screen enforces that: it is not on the
+  allow-list). An all-zero key and timestamp turn signing off. The key file is
+  replaced atomically with mode 0600.
+* **The key stays secret**: nothing here logs, prints or reports it;
+  SETUP_SIGNING frames are not written to the tlog (the link asks
+  :func:`carries_key`).
+
+Verification is pymavlink's (``MAVLink.check_signature``: the same stream key,
+60 s rule and SHA-256 signature), wrapped where it differs from the spec:
+pymavlink records a stream's timestamp *before* comparing the signature, so a
+frame with a wrong key and a far-future timestamp would lock the real sender's
+stream out; :meth:`Signing.check` puts the old value back when the signature
+fails. One verifier serves every link and peer of a vehicle, so a frame
+replayed to another port or from another address is still a replay.
+
+Outgoing frames are framed by :mod:`gcs_bridge.mavlink.framing` (and the
+swarm's batch encoder) without pymavlink objects; :meth:`Signing.signature`
+gives the 13 bytes a signed frame ends with (link id, 48-bit timestamp, the
+first 6 bytes of SHA-256(key + frame + link id + timestamp)), and
+:meth:`Signing.sign_frames` signs frames built unsigned elsewhere (sets the
+incompat flag, so their CRC is computed again). Tests pin the bytes to
+pymavlink's signed ``pack``.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import math
+import os
+import struct
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from fastcrc.crc16 import mcrf4xx
+from pymavlink.dialects.v20 import common as mavlink2
+
+from gcs_bridge.mavlink.outbox import Outgoing, StatusTextEncoder
+from gcs_bridge.mavlink.routing import MAGIC_V1, MAGIC_V2, SIGNATURE_LEN, frame_target
+from vehicle.interface import Severity
+
+MAVLINK_EPOCH_UNIX_S = 1420070400          # 2015-01-01T00:00:00Z
+TICKS_PER_S = 100_000                      # the signing timestamp counts 10 us
+NEW_STREAM_WINDOW = 60 * TICKS_PER_S       # a new stream may start at most 60 s behind us
+KEY_LEN = 32
+INCOMPAT_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+
+# PX4 main's allow-list (message_signing.md, "Unsigned Message Allowlist"):
+# accepted unsigned whatever the signing state.
+UNSIGNED_ALLOWED = frozenset({
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink2.MAVLINK_MSG_ID_RADIO_STATUS,
+    mavlink2.MAVLINK_MSG_ID_ADSB_VEHICLE,
+    mavlink2.MAVLINK_MSG_ID_COLLISION,
+})
+
+_LINK_AND_TIME = struct.Struct("<BQ")      # link id + timestamp; the timestamp's low 6 bytes go on the wire
+_CRC = struct.Struct("<H")
+
+
+def timestamp_from_unix(unix_s: float) -> int:
+    """Signing timestamp (10 us since 2015-01-01) of a Unix time; 0 before 2015."""
+    if not math.isfinite(unix_s) or unix_s <= MAVLINK_EPOCH_UNIX_S:
+        return 0
+    return int((unix_s - MAVLINK_EPOCH_UNIX_S) * TICKS_PER_S)
+
+
+class SigningKeyError(ValueError):
+    """A key file we cannot use; the message names the file, never its contents."""
+
+
+def parse_key(text: str, where: str = "key") -> bytes | None:
+    """64 hexadecimal characters (surrounding white space allowed) -> the 32-byte
+    key, or None for an all-zero key (signing off)."""
+    stripped = text.strip()
+    if len(stripped) != 2 * KEY_LEN:
+        raise SigningKeyError(f"{where}: expected {2 * KEY_LEN} hexadecimal characters, found {len(stripped)}")
+    try:
+        key = bytes.fromhex(stripped)
+    except ValueError:
+        raise SigningKeyError(f"{where}: not hexadecimal") from None
+    return None if not any(key) else key
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write, fsync, rename: a reader sees the old file or the new one, mode 0600."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, 0o600)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    try:   # the rename itself survives a crash once the directory is synced
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+@dataclass(frozen=True, slots=True)
+class KeyStore:
+    """Where a vehicle keeps its key (hex text) and, beside it, its last
+    timestamp (decimal text, ``<key file>.timestamp``). ``read_only``: a
+    swarm's shared key (SETUP_SIGNING cannot replace it)."""
+
+    key_path: Path
+    read_only: bool = False
+
+    @property
+    def timestamp_path(self) -> Path:
+        return self.key_path.with_name(self.key_path.name + ".timestamp")
+
+    def load(self) -> tuple[bytes | None, int]:
+        """(key or None, stored timestamp). A missing key file is no key; a
+        malformed one raises SigningKeyError (before anything is bound)."""
+        try:
+            text = self.key_path.read_text(encoding="ascii", errors="replace")
+        except FileNotFoundError:
+            key = None
+        except OSError as exc:
+            raise SigningKeyError(f"{self.key_path}: {exc.strerror}") from None
+        else:
+            key = parse_key(text, str(self.key_path))
+        return key, self.load_timestamp()
+
+    def load_timestamp(self) -> int:
+        try:
+            text = self.timestamp_path.read_text(encoding="ascii").strip()
+        except (OSError, UnicodeDecodeError):
+            return 0
+        return int(text) if text.isdigit() else 0
+
+    def replace(self, key: bytes | None, timestamp: int) -> None:
+        """Store a new key (None: signing off, written as zeros as PX4 does) and its timestamp."""
+        _write_atomic(self.key_path, ((key or bytes(KEY_LEN)).hex() + "\n").encode("ascii"))
+        self.save_timestamp(timestamp)
+
+    def save_timestamp(self, timestamp: int) -> None:
+        """Keep ``timestamp`` unless the file already holds a later one (many
+        vehicles of a swarm share one file: the highest wins, as PX4's checkpoint)."""
+        if self.load_timestamp() >= timestamp:
+            return
+        _write_atomic(self.timestamp_path, f"{timestamp}\n".encode("ascii"))
+
+
+class Verdict(enum.Enum):
+    """What the screen decided about one incoming frame."""
+
+    SIGNED = "signed"                # signature good, timestamp new
+    ALLOWED_UNSIGNED = "allowed"     # unsigned, but on the allow-list
+    UNSIGNED = "unsigned"            # unsigned (or MAVLink 1) and not allowed
+    BAD_SIGNATURE = "bad_signature"  # signed with another key, or altered
+    REPLAYED = "replayed"            # timestamp not newer than its stream's, or a new stream too old
+
+
+class SetupResult(enum.Enum):
+    KEY_ACCEPTED = "key accepted"
+    SIGNING_DISABLED = "signing disabled"
+    REFUSED_ARMED = "refused while armed"
+    REFUSED_READ_ONLY = "refused: the key is the swarm's key file"
+    STORAGE_ERROR = "key not stored"
+
+
+@dataclass(slots=True)
+class SigningCounters:
+    signed_in: int = 0
+    allowed_unsigned_in: int = 0
+    setups: int = 0
+
+
+class Signing:
+    """One vehicle's signing state: key, timestamp, the streams it has seen.
+
+    Shared by every link of the vehicle (one link id each). Holds no socket;
+    the wall clock is given (``wall_clock``, Unix seconds) and only read to
+    date outgoing frames. ``store`` None: a key set by SETUP_SIGNING lives in
+    memory only.
+    """
+
+    def __init__(self, key: bytes | None = None, timestamp: int = 0, *, store: KeyStore | None = None,
+                 wall_clock: Callable[[], float] | None = None) -> None:
+        import time
+
+        if key is not None and len(key) != KEY_LEN:
+            raise ValueError(f"a signing key is {KEY_LEN} bytes, got {len(key)}")
+        self.store = store
+        self._wall_clock = wall_clock or time.time
+        self.counters = SigningCounters()
+        self._verifier = mavlink2.MAVLink(None, 0, 0)   # pymavlink's check_signature and its stream table
+        self.key: bytes | None = None
+        self._set_key(key, max(timestamp, timestamp_from_unix(self._wall_clock())))
+
+    @classmethod
+    def from_store(cls, store: KeyStore, *, wall_clock: Callable[[], float] | None = None) -> Signing:
+        """The state kept in ``store``; its timestamp starts at max(wall clock,
+        stored + 1) and is written back at once (a crash right after start
+        still moves the floor)."""
+        key, stored = store.load()
+        signing = cls(key, stored + 1 if stored else 0, store=store, wall_clock=wall_clock)
+        if key is not None:
+            signing.checkpoint()
+        return signing
+
+    @property
+    def active(self) -> bool:
+        return self.key is not None
+
+    @property
+    def timestamp(self) -> int:
+        """The last timestamp used or accepted (the next one is larger)."""
+        return self._verifier.signing.timestamp
+
+    def _set_key(self, key: bytes | None, timestamp: int) -> None:
+        s = self._verifier.signing
+        self.key = key if key and any(key) else None
+        s.secret_key = self.key
+        s.timestamp = timestamp
+        s.stream_timestamps = {}
+
+    # ---- incoming -------------------------------------------------------------
+
+    def check(self, frame: bytes | bytearray, start: int = 0, end: int | None = None) -> Verdict:
+        """The verdict on one whole frame ``frame[start:end]`` (signing active)."""
+        end = len(frame) if end is None else end
+        magic = frame[start]
+        if magic == MAGIC_V1 or not frame[start + 2] & INCOMPAT_SIGNED:
+            msgid = frame[start + 5] if magic == MAGIC_V1 else (
+                frame[start + 7] | frame[start + 8] << 8 | frame[start + 9] << 16)
+            if msgid in UNSIGNED_ALLOWED:
+                self.counters.allowed_unsigned_in += 1
+                return Verdict.ALLOWED_UNSIGNED
+            return Verdict.UNSIGNED
+        msgbuf = bytearray(frame[start:end])
+        sysid, compid = msgbuf[5], msgbuf[6]
+        streams = self._verifier.signing.stream_timestamps
+        stream = (msgbuf[-SIGNATURE_LEN], sysid, compid)
+        before = streams.get(stream)
+        if self._verifier.check_signature(msgbuf, sysid, compid):
+            self.counters.signed_in += 1
+            return Verdict.SIGNED
+        if streams.get(stream) == before:
+            return Verdict.REPLAYED          # rejected on its timestamp, before the hash
+        # pymavlink took the timestamp before the hash failed: undo, so a forged
+        # frame cannot move a real stream forward
+        if before is None:
+            del streams[stream]
+        else:
+            streams[stream] = before
+        return Verdict.BAD_SIGNATURE
+
+    def vouches_for(self, msg: mavlink2.MAVLink_message) -> bool:
+        """Whether a received message may be trusted as coming from a key holder:
+        always with signing off; with it on, only a verified signed message (an
+        allow-listed unsigned HEARTBEAT is delivered, but is no ground station)."""
+        return self.key is None or msg.get_signed()
+
+    # ---- outgoing -------------------------------------------------------------
+
+    def next_timestamp(self) -> int:
+        s = self._verifier.signing
+        s.timestamp = max(s.timestamp + 1, timestamp_from_unix(self._wall_clock()))
+        return s.timestamp
+
+    def signature(self, frame: bytes, link_id: int) -> bytes:
+        """The 13 bytes that follow ``frame`` (a whole MAVLink 2 frame with the
+        signed flag set, CRC included) on link ``link_id``; takes a timestamp."""
+        block = _LINK_AND_TIME.pack(link_id, self.next_timestamp())[:7]
+        return block + hashlib.sha256(self.key + frame + block).digest()[:6]   # type: ignore[operator]
+
+    def sign_frames(self, frames: bytes, link_id: int) -> bytes:
+        """Unsigned MAVLink 2 frames, back to back, signed: each gets the signed
+        flag, a new CRC (the flag is in the header) and its signature."""
+        out = bytearray()
+        pos, n = 0, len(frames)
+        crc_extra_of = _crc_extra
+        while pos < n:
+            end = pos + 12 + frames[pos + 1]
+            body = bytearray(frames[pos:end - 2])
+            body[2] |= INCOMPAT_SIGNED
+            msgid = body[7] | body[8] << 8 | body[9] << 16
+            frame = bytes(body) + _CRC.pack(mcrf4xx(bytes(body[1:]) + crc_extra_of(msgid)))
+            out += frame
+            out += self.signature(frame, link_id)
+            pos = end
+        return bytes(out)
+
+    # ---- the key ----------------------------------------------------------------
+
+    def setup(self, key: bytes, initial_timestamp: int) -> SetupResult:
+        """Apply SETUP_SIGNING's key and timestamp (armed state is the caller's
+        to check): an all-zero key and timestamp turn signing off; otherwise
+        the timestamp is max(requested, wall clock, ours if the key is the same).
+        Stored first: a key that cannot be stored is not applied (PX4)."""
+        if self.store is not None and self.store.read_only:
+            return SetupResult.REFUSED_READ_ONLY
+        key = bytes(key)
+        if not any(key) and initial_timestamp == 0:
+            new_key, timestamp = None, 0
+        else:
+            new_key = key
+            timestamp = max(initial_timestamp, timestamp_from_unix(self._wall_clock()))
+            if self.key == key:
+                timestamp = max(timestamp, self.timestamp)
+        if self.store is not None:
+            try:
+                self.store.replace(new_key, timestamp)
+            except OSError:
+                return SetupResult.STORAGE_ERROR
+        self._set_key(new_key, timestamp)
+        self.counters.setups += 1
+        return SetupResult.KEY_ACCEPTED if new_key is not None else SetupResult.SIGNING_DISABLED
+
+    def checkpoint(self) -> None:
+        """Write the timestamp beside the key (at start and at a clean exit)."""
+        if self.store is not None and self.key is not None:
+            try:
+                self.store.save_timestamp(self.timestamp)
+            except OSError:
+                pass    # the wall clock still keeps the timestamp moving on the next start
+
+
+def _crc_extra(msgid: int) -> bytes:
+    cls = mavlink2.mavlink_map.get(msgid)
+    return bytes([cls.crc_extra]) if cls is not None else b"\x00"
+
+
+@dataclass(frozen=True, slots=True)
+class Screened:
+    """A datagram after the signing screen: the frames that may be decoded, and
+    how many were rejected for each reason."""
+
+    data: bytes
+    unsigned: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
+    unframed: int = 0      # a tail that does not frame, dropped whole (a bad frame, not a signing reject)
+
+    @property
+    def rejected(self) -> int:
+        return self.unsigned + self.bad_signature + self.replayed
+
+
+def screen_datagram(data: bytes, signing: Signing) -> Screened:
+    """Cut the frames ``signing`` rejects out of one datagram (call it only
+    while ``signing.active``). Frames are found by their length byte, as the
+    routing walk does; bytes that do not frame, and all after them, are
+    dropped whole (``unframed``): a resyncing parser must never find an
+    unchecked frame in them."""
+    n = len(data)
+    pos = 0
+    kept: bytearray | None = None
+    kept_from = 0
+    counts = {Verdict.UNSIGNED: 0, Verdict.BAD_SIGNATURE: 0, Verdict.REPLAYED: 0}
+    while pos < n:
+        framed = frame_target(data, pos)
+        if framed is None:
+            break
+        end = framed[0]
+        verdict = signing.check(data, pos, end)
+        if verdict in counts:
+            counts[verdict] += 1
+            if kept is None:
+                kept = bytearray()
+            kept += data[kept_from:pos]
+            kept_from = end
+        pos = end
+    unframed = 0
+    if pos < n:
+        # bytes the walk cannot frame are dropped whole: a resyncing parser could
+        # find an unchecked frame inside them
+        unframed = 1
+        if kept is None:
+            kept = bytearray()
+        kept += data[kept_from:pos]
+        kept_from = n
+    if kept is None:
+        return Screened(data)
+    kept += data[kept_from:]
+    return Screened(bytes(kept), counts[Verdict.UNSIGNED], counts[Verdict.BAD_SIGNATURE], counts[Verdict.REPLAYED],
+                    unframed)
+
+
+def mark_signed(msg: mavlink2.MAVLink_message) -> None:
+    """Record on a decoded message whether its frame carried a signature that the
+    screen verified (pymavlink's own ``get_signed()`` / ``get_link_id()``).
+    Only call it for messages that passed the screen while signing was on."""
+    buf = msg.get_msgbuf()
+    if buf and buf[0] == MAGIC_V2 and buf[2] & INCOMPAT_SIGNED:
+        msg._signed = True
+        msg._link_id = buf[-SIGNATURE_LEN]
+
+
+def carries_key(msg: mavlink2.MAVLink_message) -> bool:
+    """Whether a message holds a signing key (it must never reach the tlog)."""
+    return msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_SETUP_SIGNING
+
+
+class SetupSigningService:
+    """SETUP_SIGNING, sans-I/O: ``handle(msg, now_s, peer, armed)`` -> STATUSTEXT
+    replies to the sender (the message has no ACK of its own). The screen has
+    already refused an unsigned SETUP_SIGNING when a key exists."""
+
+    def __init__(self, signing: Signing, sysid: int, compid: int, texts: StatusTextEncoder) -> None:
+        self.signing = signing
+        self.sysid = sysid
+        self.compid = compid
+        self.texts = texts
+        self.results: dict[SetupResult, int] = {}
+
+    def handle(self, msg: mavlink2.MAVLink_setup_signing_message, now_s: float, peer, armed: bool) -> list[Outgoing]:
+        if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, self.compid):
+            return []                                   # another system's key: not ours to apply
+        if self.signing.active and not msg.get_signed():     # (the screen drops these first)
+            return self._reply(Severity.WARNING, "Signing: SETUP_SIGNING must be signed with the current key", peer)
+        if armed:
+            result = SetupResult.REFUSED_ARMED
+        else:
+            result = self.signing.setup(bytes(msg.secret_key), int(msg.initial_timestamp))
+        self.results[result] = self.results.get(result, 0) + 1
+        severity = Severity.INFO if result in (SetupResult.KEY_ACCEPTED, SetupResult.SIGNING_DISABLED) else Severity.WARNING
+        note = ""
+        if result is SetupResult.KEY_ACCEPTED and self.signing.store is None:
+            note = " (not stored: no key file)"
+        return self._reply(severity, f"Signing: {result.value}{note}", peer)
+
+    def _reply(self, severity: Severity, text: str, peer) -> list[Outgoing]:
+        return [Outgoing(m, peer) for m in self.texts.encode(severity, text)]
