@@ -105,6 +105,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "from the defaults if missing, saved after every accepted PARAM_SET and on "
                         "MAV_CMD_PREFLIGHT_STORAGE")
     p.add_argument("--airframe", default=None, metavar="FILE", help="airframe TOML file (default: the paper's Table 1)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key: FILE holds 64 hexadecimal characters (signing on), or does not exist "
+                        "yet (signing off until a SETUP_SIGNING, whose key is stored there, mode 0600); the "
+                        "timestamp is kept in FILE.timestamp. Zenoh commands are refused while signing is on")
     p.add_argument("--seed", type=int, default=0, help="random seed (wind gusts)")
     add_zenoh_arguments(p)
     p.set_defaults(func=run_command)
@@ -142,9 +146,11 @@ def _banner(args, sysid: int, plans, speed: float | None, where) -> list[str]:
 def run_command(args: argparse.Namespace) -> int:
     from gcs_bridge.mavlink.layout import LayoutError, addressing
     from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
+    from gcs_bridge.mavlink.signing import KeyStore, Signing, SigningKeyError
     from gcs_bridge.mavlink.telemetry import MessageCache, TelemetryContext
     from gcs_bridge.mavlink.tlog import TlogWriter
     from gcs_bridge.zenoh.mirror import make_zenoh_port
+    from gcs_bridge.zenoh.signing_gate import SignedOnlyCommands
     from vehicle.airframe import DEFAULT_AIRFRAME, AirframeError, load_airframe
     from vehicle.params import ParameterError, ParameterStore
     from vehicle.params_file import ParamsFile, ParamsFileError, open_store
@@ -180,6 +186,11 @@ def run_command(args: argparse.Namespace) -> int:
     except ParameterError as exc:
         return fail(f"--param {exc}")
 
+    try:   # a malformed key file is refused before anything is bound
+        signing = Signing() if args.signing_key is None else Signing.from_store(KeyStore(Path(args.signing_key)))
+    except SigningKeyError as exc:
+        return fail(f"--signing-key {exc}")
+
     vehicle = Vehicle(airframe, params, seed=args.seed)
     saver = None
     if params_file is not None:
@@ -196,7 +207,8 @@ def run_command(args: argparse.Namespace) -> int:
         except OSError as exc:
             return fail(f"--log {args.log}: {exc.strerror}")
     try:
-        bridge = MavlinkBridge.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=args.rate_cap)
+        bridge = MavlinkBridge.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=args.rate_cap,
+                                    signing=signing)
     except OSError as exc:
         if tlog is not None:
             tlog.close()
@@ -209,7 +221,9 @@ def run_command(args: argparse.Namespace) -> int:
     ports = [bridge]
     # zenoh keys carry the vehicle id (1 + instance: unique where sysids repeat),
     # or the sysid given with --sysid
-    zenoh_port = make_zenoh_port(args, vehicle, sysid if args.sysid is not None else where.vehicle_id, messages)
+    # (zenoh commands carry no signature: refused whenever signing is on)
+    zenoh_port = make_zenoh_port(args, SignedOnlyCommands(vehicle, signing),
+                                 sysid if args.sysid is not None else where.vehicle_id, messages)
     if zenoh_port is not None:
         ports.append(zenoh_port)
 
@@ -221,7 +235,11 @@ def run_command(args: argparse.Namespace) -> int:
         runtime.request_stop()
 
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    print("\n".join(_banner(args, sysid, plans, args.speed, where)), flush=True)
+    lines = _banner(args, sysid, plans, args.speed, where)
+    if args.signing_key is not None:
+        state = "on" if signing.active else "off until SETUP_SIGNING"
+        lines.insert(-1, f"  MAVLink 2 signing {state} (key file {args.signing_key}); MAVSDK needs signing off")
+    print("\n".join(lines), flush=True)
     try:
         stats = runtime.run()
     finally:

@@ -61,6 +61,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--params-dir", default=None, metavar="DIR",
                    help="vehicle i keeps its parameters in DIR/vehicle-<1+i>.params (QGroundControl's format; "
                         "created from the defaults if missing, saved after every accepted PARAM_SET)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing for every vehicle with the one key in FILE (64 hexadecimal characters); "
+                        "each vehicle keeps its own streams and timestamp, SETUP_SIGNING cannot change the swarm's "
+                        "key, zenoh commands are refused")
     p.add_argument("--ray", default=None, metavar="local|ADDRESS",
                    help="place the workers as Ray actors: 'local' starts a Ray on 127.0.0.1, or a cluster address")
     add_zenoh_arguments(p)
@@ -115,10 +119,21 @@ def _check_params_dir(directory: str, instances: list[int]) -> None:
             read_params_file(path)
 
 
+def _check_signing_key(path: str) -> None:
+    """Refuse a missing or malformed swarm key before any worker binds a port
+    (SigningKeyError, a ValueError, names the file, never the key)."""
+    from gcs_bridge.mavlink.signing import KeyStore, SigningKeyError
+
+    key, _ = KeyStore(Path(path), read_only=True).load()
+    if key is None:
+        raise SigningKeyError(f"{path}: no key (a swarm's key file must exist and hold a non-zero key)")
+
+
 def swarm_command(args: argparse.Namespace) -> int:
     from gcs_bridge.mavlink.layout import MAX_INSTANCES, LayoutError, check_layout
     from gcs_bridge.swarm.placement import DIED, DONE, FAILED, KILLED, PlacementError, place_workers
     from gcs_bridge.swarm.worker import swarm_worker, worker_spec
+    from gcs_bridge.mavlink.signing import SigningKeyError
     from gcs_bridge.zenoh.session import ZenohOptionsError
     from vehicle.airframe import AirframeError, load_airframe
     from vehicle.params import ParameterError, ParameterStore
@@ -143,10 +158,14 @@ def swarm_command(args: argparse.Namespace) -> int:
             load_airframe(args.airframe)
         if args.params_dir is not None:
             _check_params_dir(args.params_dir, instances)
+        if args.signing_key is not None:
+            _check_signing_key(args.signing_key)
     except ParameterError as exc:
         return _fail(f"--param {exc}")
     except AirframeError as exc:
         return _fail(str(exc))
+    except SigningKeyError as exc:
+        return _fail(f"--signing-key {exc}")
     except ValueError as exc:      # a params file: its name and line
         return _fail(f"--params-dir {exc}")
     batches = plan_workers(instances, workers)
@@ -154,7 +173,8 @@ def swarm_command(args: argparse.Namespace) -> int:
         specs = [worker_spec(worker=w, instances=batch, speed=args.speed, duration_s=args.duration,
                              rate_cap_hz=args.rate_cap, seed=args.seed, bind=args.bind, gcs_host=args.gcs_host,
                              home=args.home, zenoh=_zenoh_spec(args, batch[0]), airframe=args.airframe,
-                             params=args.param, params_dir=args.params_dir)
+                             params=args.param, params_dir=args.params_dir,
+                             signing_key=None if args.signing_key is None else str(Path(args.signing_key).resolve()))
                  for w, batch in enumerate(batches)]
     except ZenohOptionsError as exc:
         return _fail(str(exc))

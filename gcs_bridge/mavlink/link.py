@@ -64,7 +64,7 @@ from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
 from gcs_bridge.mavlink.routing import INCOMPAT_SIGNED, SIGNATURE_LEN, drop_foreign_frames
-from gcs_bridge.mavlink.signing import Signing, carries_key, mark_signed, screen_datagram
+from gcs_bridge.mavlink.signing import Signing, carries_key, checkpoint_all, mark_signed, screen_datagram
 from gcs_bridge.mavlink.telemetry import (
     DEFAULT_HOME,
     GCS_RATES_HZ,
@@ -603,7 +603,6 @@ class VehicleEndpoint:
     def close(self) -> None:
         for link in self.links.values():
             link.close()
-        self.node.signing.checkpoint()      # the last timestamp, beside the key
         if self._tlog is not None:
             self._tlog.close()
 
@@ -834,6 +833,7 @@ class MavlinkBridge:
         self._selector.close()
         for endpoint in self.endpoints:
             endpoint.close()
+        checkpoint_all(e.node.signing for e in self.endpoints)   # the last timestamps, beside their keys
 
     def totals(self) -> dict[str, int]:
         """The counters of every vehicle and link, summed (the summary line's figures)."""

@@ -48,12 +48,13 @@ pymavlink's signed ``pack``.
 from __future__ import annotations
 
 import enum
+import fcntl
 import hashlib
 import math
 import os
 import struct
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -173,11 +174,22 @@ class KeyStore:
         self.save_timestamp(timestamp)
 
     def save_timestamp(self, timestamp: int) -> None:
-        """Keep ``timestamp`` unless the file already holds a later one (many
-        vehicles of a swarm share one file: the highest wins, as PX4's checkpoint)."""
-        if self.load_timestamp() >= timestamp:
-            return
-        _write_atomic(self.timestamp_path, f"{timestamp}\n".encode("ascii"))
+        """Keep ``timestamp`` unless the file already holds a later one (the
+        workers of a swarm share one file: the highest wins, as PX4's
+        checkpoint; they take turns on a lock of the key file)."""
+        try:
+            lock = open(self.key_path, "rb")
+        except OSError:
+            lock = None
+        try:
+            if lock is not None:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+            if self.load_timestamp() >= timestamp:
+                return
+            _write_atomic(self.timestamp_path, f"{timestamp}\n".encode("ascii"))
+        finally:
+            if lock is not None:
+                lock.close()
 
 
 class Verdict(enum.Enum):
@@ -354,6 +366,31 @@ class Signing:
                 self.store.save_timestamp(self.timestamp)
             except OSError:
                 pass    # the wall clock still keeps the timestamp moving on the next start
+
+
+def checkpoint_all(signings: Iterable[Signing]) -> None:
+    """Checkpoint many vehicles at once: per key store, one write of the
+    highest timestamp (a swarm's vehicles share the swarm's store)."""
+    latest: dict[KeyStore, int] = {}
+    for signing in signings:
+        if signing.store is not None and signing.key is not None:
+            latest[signing.store] = max(latest.get(signing.store, 0), signing.timestamp)
+    for store, timestamp in latest.items():
+        try:
+            store.save_timestamp(timestamp)
+        except OSError:
+            pass
+
+
+def swarm_signings(key_file: str | None, count: int) -> list[Signing]:
+    """The signing states of ``count`` vehicles of a swarm: each its own (its
+    streams, its timestamp), all with the swarm's key from ``key_file``, which
+    SETUP_SIGNING cannot replace (one key per swarm; None: no signing)."""
+    if key_file is None:
+        return [Signing() for _ in range(count)]
+    store = KeyStore(Path(key_file), read_only=True)
+    key, stored = store.load()
+    return [Signing(key, stored + 1 if stored else 0, store=store) for _ in range(count)]
 
 
 def _crc_extra(msgid: int) -> bytes:

@@ -29,15 +29,18 @@ LOOPBACK = "127.0.0.1"
 def worker_spec(*, worker: int, instances: Sequence[int], speed: float | None, duration_s: float | None,
                 rate_cap_hz: float | None, seed: int, bind: str | None, gcs_host: str,
                 home: tuple[float, float, float], zenoh: dict | None, airframe: str | None,
-                params: Sequence[tuple[str, float]], params_dir: str | None = None) -> dict:
+                params: Sequence[tuple[str, float]], params_dir: str | None = None,
+                signing_key: str | None = None) -> dict:
     """The JSON-able spec of one worker. ``bind`` None: the address Ray placed the
     worker on (its node's IP), or loopback for a local process. ``params_dir``:
-    each vehicle keeps its parameters in ``<dir>/vehicle-<id>.params``."""
+    each vehicle keeps its parameters in ``<dir>/vehicle-<id>.params``.
+    ``signing_key``: the swarm's key file (its path: the key itself never
+    travels in a spec; a Ray node needs the file at the same path)."""
     return {
         "worker": worker, "instances": list(instances), "speed": speed, "duration_s": duration_s,
         "rate_cap_hz": rate_cap_hz, "seed": seed, "bind": bind, "gcs_host": gcs_host, "home": list(home),
         "zenoh": zenoh, "airframe": airframe, "params": [list(p) for p in params],
-        "params_dir": params_dir,
+        "params_dir": params_dir, "signing_key": signing_key,
     }
 
 
@@ -103,6 +106,7 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
     """Run one worker's vehicles until the spec's duration or a stop request."""
     from gcs_bridge.mavlink.layout import addressing
     from gcs_bridge.mavlink.link import MavlinkBridge, SwarmMember
+    from gcs_bridge.mavlink.signing import swarm_signings
     from vehicle.airframe import DEFAULT_AIRFRAME, load_airframe
     from vehicle.fleet import Fleet
     from vehicle.runtime import Runtime
@@ -116,9 +120,11 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
     params = dict(spec["params"])
     stores, saver = _parameter_stores(instances, params, spec.get("params_dir"))
     fleet = Fleet(len(instances), airframe, stores, seeds=[spec["seed"] + i for i in instances])
+    signings = swarm_signings(spec.get("signing_key"), len(instances))   # one key for the swarm, a state each
     members = []
     for k, instance in enumerate(instances):
-        member = SwarmMember.for_instance(fleet.vehicle(k), instance, bind_host=host, home=home)
+        member = dataclasses.replace(SwarmMember.for_instance(fleet.vehicle(k), instance, bind_host=host, home=home),
+                                     signing=signings[k])
         if gcs_host != LOOPBACK:   # the ground station lives on another machine: send there
             plans = tuple(dataclasses.replace(p, destination=(gcs_host, p.destination[1]))
                           if p.destination is not None else p for p in member.plans)
@@ -137,10 +143,11 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
         from gcs_bridge.zenoh.keys import VehicleIdentity
         from gcs_bridge.zenoh.mirror import MirroredVehicle, ZenohMirror
         from gcs_bridge.zenoh.session import ZenohOptions
+        from gcs_bridge.zenoh.signing_gate import SignedOnlyCommands
 
         options = ZenohOptions(mode=zenoh["mode"], listen=tuple(zenoh["listen"]), connect=tuple(zenoh["connect"]),
                                prefix=zenoh["prefix"])
-        mirrored = [MirroredVehicle(VehicleIdentity.of_instance(i), m.vehicle, m.messages)
+        mirrored = [MirroredVehicle(VehicleIdentity.of_instance(i), SignedOnlyCommands(m.vehicle, m.signing), m.messages)
                     for i, m in zip(instances, members)]
         mirror = ZenohMirror(options, mirrored, worker=f"w{worker}",
                              log=lambda text: emit({"kind": "log", "text": f"worker {worker}: {text}"}))
@@ -159,7 +166,7 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
             "instance": instance, "sysid": a.sysid, "network": a.network, "gcs_port": a.gcs_bind,
             "api_port": a.api_bind, "gcs_dest": a.gcs_dest, "api_dest": a.api_dest,
             "zenoh_key": f"{spec['zenoh']['prefix']}/{a.vehicle_id}" if spec["zenoh"] else None,
-            "worker": worker, "host": host,
+            "worker": worker, "host": host, "signing": members[k].signing.active,
         })
     emit({"kind": "bound", "vehicles": vehicles,
           "zenoh_listen": list(zenoh["listen"]) if mirror is not None else []})
