@@ -267,3 +267,229 @@ def test_zenoh_commands_are_refused_while_signing_is_on():
     signing.setup(KEY, 0)
     refused = gated.submit(Arm())
     assert refused.result is Result.DENIED and refused.reason == REFUSED and gated.refused == 1
+
+
+# ---- real vehicles over loopback UDP --------------------------------------------
+
+WALL_LIMIT_S = 30.0
+ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def write_key(path: Path, key: bytes) -> Path:
+    path.write_text(key.hex() + "\n")
+    path.chmod(0o600)
+    return path
+
+
+class UdpClient:
+    """A pymavlink connection to one of the vehicle's bound ports (MAVLink 2),
+    signing with ``key`` through pymavlink's own ``setup_signing``."""
+
+    def __init__(self, port: int, key: bytes | None = None, *, link_id: int = 0, sysid: int = 255,
+                 target: int = 1) -> None:
+        self.target = target
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid,
+                                               source_component=190, dialect="common")
+        if key is not None:
+            self.conn.setup_signing(key, sign_outgoing=True, link_id=link_id)
+        self.texts: list[str] = []
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def frame(self, msg) -> bytes:
+        """``msg`` as this client's next frame (signed if it signs), not sent."""
+        mav = self.conn.mav
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        return frame
+
+    def send(self, msg) -> bytes:
+        frame = self.frame(msg)
+        self.conn.write(frame)
+        return frame
+
+    def heartbeat(self) -> bytes:
+        return self.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID,
+                                                            0, 0, 0, 3))
+
+    def arm(self, arm: bool = True) -> bytes:
+        return self.send(mavlink2.MAVLink_command_long_message(self.target, 1, 400, 0, 1.0 if arm else 0.0,
+                                                               0, 0, 0, 0, 0, 0))
+
+    def wait(self, kinds: list[str], until, limit_s: float = 10.0, max_messages: int = 20_000):
+        """Messages of ``kinds`` until ``until(msg)`` is true (returned) or the limits run out (None)."""
+        end = time.monotonic() + limit_s
+        for _ in range(max_messages):
+            left = end - time.monotonic()
+            if left <= 0:
+                return None
+            m = self.conn.recv_match(type=kinds + ["STATUSTEXT"], blocking=True, timeout=min(left, 1.0))
+            if m is None:
+                continue
+            if m.get_type() == "STATUSTEXT":
+                self.texts.append(m.text)
+                if "STATUSTEXT" not in kinds:
+                    continue
+            if until(m):
+                return m
+        return None
+
+    def heartbeat_from_vehicle(self, limit_s: float = 10.0):
+        return self.wait(["HEARTBEAT"], lambda m: m.get_srcSystem() != 255 and m.type == mavlink2.MAV_TYPE_QUADROTOR,
+                         limit_s)
+
+    def armed(self, sysid: int) -> bool:
+        hb = self.wait(["HEARTBEAT"], lambda m: m.get_srcSystem() == sysid, 10.0)
+        assert hb is not None, "no HEARTBEAT from the vehicle"
+        return bool(hb.base_mode & ARMED)
+
+    def ack(self, command: int = 400, limit_s: float = 5.0):
+        return self.wait(["COMMAND_ACK"], lambda m: m.command == command, limit_s)
+
+    def sim_ms(self, limit_s: float = 10.0) -> int:
+        m = self.wait(["ATTITUDE"], lambda m: True, limit_s)
+        assert m is not None
+        return m.time_boot_ms
+
+    def wait_sim(self, until_ms: int) -> None:
+        """Until the vehicle's own clock passes ``until_ms`` (simulated time, no sleep)."""
+        m = self.wait(["ATTITUDE"], lambda m: m.time_boot_ms >= until_ms, WALL_LIMIT_S)
+        assert m is not None, f"the vehicle's clock did not reach {until_ms} ms"
+
+
+@pytest.fixture
+def mavlink2_env(monkeypatch):
+    monkeypatch.setenv("MAVLINK20", "1")      # pymavlink's mavutil picks its v2 dialect per connection
+
+
+def ready_fields(v) -> dict[str, int]:
+    """sysid and bound ports from the vehicle's ready line (instances from 40 on use the swarm layout)."""
+    fields = dict(item.split("=") for item in v.banner[-1].split()[2:])
+    return {name: int(value) for name, value in fields.items()}
+
+
+def signature_timestamp(frame: bytes) -> int:
+    low, high = struct.unpack("<IH", frame[-12:-6])
+    return low | high << 32
+
+
+def test_signed_arm_accepted_unsigned_wrong_key_and_replayed_rejected(mavquad_vehicle, mavlink2_env, tmp_path):
+    key_file = write_key(tmp_path / "vehicle.key", KEY)
+    v = mavquad_vehicle(640, speed=10, extra=["--signing-key", str(key_file)])
+    where = ready_fields(v)
+    sysid, api = where["sysid"], where["api"]
+    assert any("signing on" in line for line in v.banner) and not any(KEY.hex() in line for line in v.lines)
+    good = UdpClient(api, KEY, link_id=1, target=sysid)
+    plain = UdpClient(api, target=sysid)
+    wrong = UdpClient(api, OTHER_KEY, link_id=2, sysid=254, target=sysid)
+    try:
+        good.heartbeat()
+        hb = good.heartbeat_from_vehicle()
+        assert hb is not None and hb.get_signed(), "the vehicle signs what it sends; the client verified it"
+        assert good.conn.mav.signing.goodsig_count > 0 and good.conn.mav.signing.badsig_count == 0
+
+        plain.heartbeat()                         # allowed unsigned (PX4's list): no effect, no harm
+        plain.arm()
+        wrong.arm()
+        start = good.sim_ms()
+        good.wait_sim(start + 2000)               # 2 s of simulated time for the refused commands to act
+        assert good.ack(limit_s=0.5) is None and not good.armed(sysid)
+
+        armed_frame = good.arm()
+        ack = good.ack()
+        assert ack is not None and ack.result == mavlink2.MAV_RESULT_ACCEPTED and ack.get_msgbuf()[2] & 1
+        assert good.wait(["HEARTBEAT"], lambda m: m.get_srcSystem() == sysid and m.base_mode & ARMED, 10)
+        good.arm(False)
+        assert good.ack().result == mavlink2.MAV_RESULT_ACCEPTED
+        assert good.wait(["HEARTBEAT"], lambda m: m.get_srcSystem() == sysid and not m.base_mode & ARMED, 10)
+
+        good.conn.write(armed_frame)              # the captured signed ARM, replayed
+        plain.conn.write(armed_frame)             # ... and from another address (one stream table per vehicle)
+        start = good.sim_ms()
+        good.wait_sim(start + 2000)
+        assert good.ack(limit_s=0.5) is None and not good.armed(sysid)
+
+        status = good.wait(["SYS_STATUS"], lambda m: m.errors_comm >= 4, 10)
+        assert status is not None, "unsigned, wrong-key and replayed frames count as comm errors"
+    finally:
+        for c in (good, plain, wrong):
+            c.close()
+    code, tail = v.stop()
+    assert code == 0
+    summary = [line for line in tail.splitlines() if "sig_rejected=" in line]
+    assert summary and int(summary[-1].split("sig_rejected=")[1].split()[0]) == 4   # unsigned, wrong, 2 replays
+    assert KEY.hex() not in tail
+
+
+def test_setup_signing_round_trip_and_restart_keeps_key_and_timestamp(mavquad_vehicle, mavlink2_env, tmp_path):
+    key_file = tmp_path / "keys" / "vehicle.key"                    # does not exist yet: signing off
+    tlog = tmp_path / "flight.tlog"
+    v = mavquad_vehicle(641, speed=10, extra=["--signing-key", str(key_file), "--log", str(tlog)])
+    where = ready_fields(v)
+    sysid, api = where["sysid"], where["api"]
+    plain = UdpClient(api, target=sysid)
+    try:
+        plain.heartbeat()
+        assert plain.heartbeat_from_vehicle() is not None
+        plain.send(mavlink2.MAVLink_setup_signing_message(sysid, 1, list(KEY), timestamp_from_unix(time.time())))
+        assert plain.wait(["STATUSTEXT"], lambda m: "key accepted" in m.text, 10), plain.texts
+        assert stat.S_IMODE(os.stat(key_file).st_mode) == 0o600
+        assert key_file.read_text().strip() == KEY.hex()
+        assert plain.texts and all(KEY.hex() not in t for t in plain.texts)
+        # from now on only signed traffic: an unsigned arm or a new unsigned key is refused
+        plain.arm()
+        plain.send(mavlink2.MAVLink_setup_signing_message(sysid, 1, list(OTHER_KEY), 0))
+        good = UdpClient(api, KEY, link_id=1, target=sysid)
+        try:
+            good.heartbeat()
+            start = good.sim_ms()
+            good.wait_sim(start + 1500)
+            assert not good.armed(sysid) and key_file.read_text().strip() == KEY.hex()
+            good.arm()
+            assert good.ack().result == mavlink2.MAV_RESULT_ACCEPTED
+            good.send(mavlink2.MAVLink_setup_signing_message(sysid, 1, list(OTHER_KEY), 0))
+            assert good.wait(["STATUSTEXT"], lambda m: "refused while armed" in m.text, 10), good.texts
+            good.arm(False)
+            assert good.ack().result == mavlink2.MAV_RESULT_ACCEPTED
+            last = good.heartbeat_from_vehicle()
+            last_ts = signature_timestamp(last.get_msgbuf())
+        finally:
+            good.close()
+    finally:
+        plain.close()
+    code, tail = v.stop()
+    assert code == 0 and KEY.hex() not in tail
+    stored = int(key_file.with_name("vehicle.key.timestamp").read_text())
+    assert stored >= last_ts, "a clean exit writes the last timestamp beside the key"
+
+    # the key and nothing of it in the tlog; no SETUP_SIGNING frame there at all
+    data = tlog.read_bytes()
+    assert KEY not in data and KEY.hex().encode() not in data
+    log = mavutil.mavlink_connection(str(tlog), dialect="common")
+    kinds = set()
+    for _ in range(200_000):
+        m = log.recv_match()
+        if m is None:
+            break
+        kinds.add(m.get_type())
+    assert "COMMAND_LONG" in kinds and "SETUP_SIGNING" not in kinds
+
+    # restart: the same key, and a timestamp that never goes back: stored + 1 wins over a clock that is
+    # behind it (50 s here: within the 60 s a client's new stream may lag, so clients still get in)
+    ahead = stored + 50 * 100_000
+    key_file.with_name("vehicle.key.timestamp").write_text(f"{ahead}\n")
+    v2 = mavquad_vehicle(641, speed=10, extra=["--signing-key", str(key_file)])
+    good = UdpClient(api, KEY, link_id=3, target=sysid)
+    try:
+        good.heartbeat()
+        first = good.heartbeat_from_vehicle()
+        assert first is not None and first.get_msgbuf()[2] & 1
+        assert signature_timestamp(first.get_msgbuf()) > ahead
+        good.arm()
+        assert good.ack().result == mavlink2.MAV_RESULT_ACCEPTED
+        good.arm(False)
+        assert good.ack().result == mavlink2.MAV_RESULT_ACCEPTED
+    finally:
+        good.close()
+    assert v2.stop()[0] == 0
