@@ -493,3 +493,78 @@ def test_setup_signing_round_trip_and_restart_keeps_key_and_timestamp(mavquad_ve
     finally:
         good.close()
     assert v2.stop()[0] == 0
+
+
+def test_mavproxy_signing_module_flies_a_signed_vehicle(mavquad_vehicle, tmp_path):
+    """MAVProxy 1.8.75's ``signing setup PASSPHRASE``: its key is SHA-256 of the
+    passphrase, so the vehicle's key file holds that digest. MAVProxy sends its
+    SETUP_SIGNING unsigned (the vehicle has a key: refused, the file stays), then
+    signs everything: arm, takeoff, land."""
+    from test_mavproxy import MAVPROXY, MavproxySession
+
+    if MAVPROXY is None:
+        pytest.skip("MAVProxy is not installed")
+    passphrase = "correct-horse-battery"
+    digest = hashlib.sha256(passphrase.encode("ascii")).digest()
+    key_file = write_key(tmp_path / "vehicle.key", digest)
+    v = mavquad_vehicle(642, speed=5, extra=["--signing-key", str(key_file)])
+    where = ready_fields(v)
+    state = tmp_path / "mavproxy"
+    state.mkdir()
+    mp = MavproxySession(where["gcs"], where["sysid"], state)
+    try:
+        mp.expect(f"Detected vehicle {where['sysid']}:1", 15)
+        mp.send("module load signing")
+        mp.expect("Loaded module signing", 10)
+        mp.send(f"signing setup {passphrase}")
+        mp.expect("Setup signing key", 10)
+        mp.send("arm throttle")
+        mp.expect("COMPONENT_ARM_DISARM: ACCEPTED", 10)
+        mp.expect("ARMED", 10)
+        mp.send("long MAV_CMD_NAV_TAKEOFF 0 0 0 nan nan nan nan")
+        mp.expect("NAV_TAKEOFF: ACCEPTED", 10)
+        mp.expect("Mode TAKEOFF", 10)
+        mp.expect("Mode HOLD", 30)            # climbed to MIS_TAKEOFF_ALT: the vehicle says so in STATUSTEXT
+        mp.send("long MAV_CMD_NAV_LAND nan nan nan nan nan nan nan")
+        mp.expect("NAV_LAND: ACCEPTED", 10)
+        mp.expect("DISARMED", 30)
+    finally:
+        mp.close()
+    assert key_file.read_text().strip() == digest.hex(), "the unsigned SETUP_SIGNING did not replace the key"
+    code, tail = v.stop()
+    assert code == 0
+    assert int(tail.split("sig_rejected=")[1].split()[0]) >= 1     # at least MAVProxy's unsigned SETUP_SIGNING
+    assert digest.hex() not in tail
+
+
+def test_a_swarm_with_one_key_signs_every_vehicle(mavquad_swarm, mavlink2_env, tmp_path):
+    key_file = write_key(tmp_path / "swarm.key", KEY)
+    swarm = mavquad_swarm(2, instance_base=645, workers=1, speed=5, extra=["--signing-key", str(key_file)])
+    first, second = swarm.vehicles
+    assert first["signing"] and second["signing"]
+    assert KEY.hex() not in swarm.manifest_path.read_text() and KEY.hex() not in "\n".join(swarm.lines)
+    signed = UdpClient(second["api_port"], KEY, link_id=1, target=second["sysid"])
+    plain = UdpClient(first["api_port"], target=first["sysid"])
+    signed_first = UdpClient(first["api_port"], KEY, link_id=2, target=first["sysid"])
+    try:
+        signed.heartbeat()
+        hb = signed.heartbeat_from_vehicle()
+        assert hb is not None and hb.get_signed()
+        signed.arm()
+        assert signed.ack().result == mavlink2.MAV_RESULT_ACCEPTED
+        plain.arm()                               # unsigned: refused, the first vehicle stays disarmed
+        signed_first.heartbeat()
+        start = signed_first.sim_ms()
+        signed_first.wait_sim(start + 1500)
+        assert not signed_first.armed(first["sysid"])
+        # the swarm's key is its key file's: SETUP_SIGNING cannot replace it on one vehicle
+        signed_first.send(mavlink2.MAVLink_setup_signing_message(first["sysid"], 1, list(OTHER_KEY), 0))
+        assert signed_first.wait(["STATUSTEXT"], lambda m: "swarm" in m.text, 10), signed_first.texts
+        signed.arm(False)
+        assert signed.ack().result == mavlink2.MAV_RESULT_ACCEPTED
+    finally:
+        for c in (signed, plain, signed_first):
+            c.close()
+    assert key_file.read_text().strip() == KEY.hex()
+    swarm.stop(timeout_s=30.0)
+    assert int(key_file.with_name("swarm.key.timestamp").read_text()) > 0
