@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import select
 import stat
 import struct
 import time
@@ -267,6 +268,72 @@ def test_zenoh_commands_are_refused_while_signing_is_on():
     signing.setup(KEY, 0)
     refused = gated.submit(Arm())
     assert refused.result is Result.DENIED and refused.reason == REFUSED and gated.refused == 1
+
+
+# ---- one link over real UDP ----------------------------------------------------
+
+
+def test_a_signing_link_screens_before_decode_and_tlog_and_flags_what_it_verified(tmp_path):
+    """In process, a real socket: what a link hands the node, what it counts,
+    what it logs, and that frames built by the swarm's batch path go out signed."""
+    import socket
+
+    from gcs_bridge.mavlink.link import LinkPlan, UdpLink
+    from gcs_bridge.mavlink.tlog import TlogWriter
+
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    peer.settimeout(5.0)
+    signing = Signing(KEY)
+    tlog = TlogWriter(tmp_path / "link.tlog")
+    link = UdpLink(LinkPlan("api", ("127.0.0.1", 0), peer.getsockname()), sysid=1, tlog=tlog,
+                   signing=signing, link_id=1)
+    try:
+        good, none = client(KEY, timestamp=signing.timestamp), client(None)
+        hb_unsigned = mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(none)
+        hb_signed = mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(good)
+        setup = mavlink2.MAVLink_setup_signing_message(1, 1, list(OTHER_KEY), 0).pack(good)
+        datagram = arm_frame(none) + hb_unsigned + arm_frame(client(OTHER_KEY, link_id=4, timestamp=signing.timestamp)) + hb_signed + setup
+        peer.sendto(datagram, link.bound)
+        peer.sendto(hb_signed, link.bound)                                   # a replay
+        received: list = []
+        for _ in range(20):                                                  # bounded; 2 datagrams
+            select.select([link.fileno()], [], [], 0.5)
+            got, _bad = link.receive()
+            received += [m for _, m in got]
+            if link.counters.datagrams_in >= 2:
+                break
+        assert [m.get_type() for m in received] == ["HEARTBEAT", "HEARTBEAT", "SETUP_SIGNING"]
+        assert [m.get_signed() for m in received] == [False, True, True]
+        assert [signing.vouches_for(m) for m in received] == [False, True, True]   # no GCS from an unsigned HB
+        c = link.counters
+        assert (c.unsigned_in, c.badsig_in, c.replayed_in, c.bad_in) == (1, 1, 1, 0)
+
+        # out: the link's own frames and frames built unsigned elsewhere, all signed and verifiable
+        link.send(mavlink2.MAVLink_attitude_message(5, 0.1, 0.2, 0.3, 0, 0, 0))
+        built = Framer(1, 1, link.framer.seq).frame(mavlink2.MAVLink_attitude_message(6, 0.1, 0.2, 0.3, 0, 0, 0))
+        if link.send_built(built, 1):
+            link.flush()
+        verifier = mavlink2.MAVLink(None, 255, 190)
+        verifier.signing.secret_key = KEY
+        verified = []
+        for _ in range(2):
+            data, _ = peer.recvfrom(65535)
+            verified += verifier.parse_buffer(data) or []
+        assert [(m.time_boot_ms, m.get_signed(), m.get_link_id()) for m in verified] == [(5, True, 1), (6, True, 1)]
+    finally:
+        link.close()
+        tlog.close()
+        peer.close()
+    log = mavutil.mavlink_connection(str(tmp_path / "link.tlog"), dialect="common")
+    kinds = []
+    for _ in range(100):
+        m = log.recv_match()
+        if m is None:
+            break
+        kinds.append(m.get_type())
+    assert kinds == ["HEARTBEAT", "HEARTBEAT", "ATTITUDE", "ATTITUDE"]         # no SETUP_SIGNING, no rejects
+    assert OTHER_KEY not in (tmp_path / "link.tlog").read_bytes()
 
 
 # ---- real vehicles over loopback UDP --------------------------------------------

@@ -424,6 +424,97 @@ def screen_datagram(data: bytes, signing: Signing) -> Screened:
     pos = 0
     kept: bytearray | None = None
     kept_from = 0
+    unsigned = bad_signature = replayed = 0
+    check = signing.check
+    while pos < n:
+        framed = frame_target(data, pos)
+        if framed is None:
+            break
+        end = framed[0]
+        verdict = check(data, pos, end)
+        if verdict is not Verdict.SIGNED and verdict is not Verdict.ALLOWED_UNSIGNED:
+            if verdict is Verdict.UNSIGNED:
+                unsigned += 1
+            elif verdict is Verdict.BAD_SIGNATURE:
+                bad_signature += 1
+            else:
+                replayed += 1
+            if kept is None:
+                kept = bytearray()
+            kept += data[kept_from:pos]
+            kept_from = end
+        pos = end
+    unframed = 0
+    if pos < n:
+        # bytes the walk cannot frame are dropped whole: a resyncing parser could
+        # find an unchecked frame inside them
+        unframed = 1
+        if kept is None:
+            kept = bytearray()
+        kept += data[kept_from:pos]
+        kept_from = n
+    if kept is None:
+        return Screened(data)
+    kept += data[kept_from:]
+    return Screened(bytes(kept), unsigned, bad_signature, replayed, unframed)
+
+
+def checkpoint_all(signings: Iterable[Signing]) -> None:
+    """Checkpoint many vehicles at once: per key store, one write of the
+    highest timestamp (a swarm's vehicles share the swarm's store)."""
+    latest: dict[KeyStore, int] = {}
+    for signing in signings:
+        if signing.store is not None and signing.key is not None:
+            latest[signing.store] = max(latest.get(signing.store, 0), signing.timestamp)
+    for store, timestamp in latest.items():
+        try:
+            store.save_timestamp(timestamp)
+        except OSError:
+            pass
+
+
+def swarm_signings(key_file: str | None, count: int) -> list[Signing]:
+    """The signing states of ``count`` vehicles of a swarm: each its own (its
+    streams, its timestamp), all with the swarm's key from ``key_file``, which
+    SETUP_SIGNING cannot replace (one key per swarm; None: no signing)."""
+    if key_file is None:
+        return [Signing() for _ in range(count)]
+    store = KeyStore(Path(key_file), read_only=True)
+    key, stored = store.load()
+    return [Signing(key, stored + 1 if stored else 0, store=store) for _ in range(count)]
+
+
+def _crc_extra(msgid: int) -> bytes:
+    cls = mavlink2.mavlink_map.get(msgid)
+    return bytes([cls.crc_extra]) if cls is not None else b"\x00"
+
+
+@dataclass(frozen=True, slots=True)
+class Screened:
+    """A datagram after the signing screen: the frames that may be decoded, and
+    how many were rejected for each reason."""
+
+    data: bytes
+    unsigned: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
+    unframed: int = 0      # a tail that does not frame, dropped whole (a bad frame, not a signing reject)
+
+    @property
+    def rejected(self) -> int:
+        return self.unsigned + self.bad_signature + self.replayed
+
+
+def screen_datagram(data: bytes, signing: Signing) -> Screened:
+    """Cut the frames ``signing`` rejects out of one datagram (call it only
+    while ``signing.active``). Frames are found by their length byte, as the
+    routing walk does; bytes that do not frame, and all after them, are
+    dropped whole (``unframed``): a resyncing parser must never find an
+    unchecked frame in them."""
+    n = len(data)
+    pos = 0
+    kept: bytearray | None = None
+    kept_from = 0
     counts = {Verdict.UNSIGNED: 0, Verdict.BAD_SIGNATURE: 0, Verdict.REPLAYED: 0}
     while pos < n:
         framed = frame_target(data, pos)
