@@ -27,17 +27,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.node import Peer
 from gcs_bridge.mavlink.outbox import StatusTextEncoder
-from gcs_bridge.mavlink.signing import (
-    NEW_STREAM_WINDOW,
-    KeyStore,
-    SetupResult,
-    SetupSigningService,
-    Signing,
-    SigningKeyError,
-    Verdict,
-    screen_datagram,
-    timestamp_from_unix,
-)
+from gcs_bridge.mavlink.setup_signing import SetupSigningService
+from gcs_bridge.mavlink.signing import NEW_STREAM_WINDOW, SetupResult, Signing, Verdict, screen_datagram, timestamp_from_unix
+from gcs_bridge.mavlink.signing_store import KeyStore, SigningKeyError
 from gcs_bridge.zenoh.signing_gate import REFUSED, SignedOnlyCommands
 from vehicle.interface import Arm, CommandResult, Result
 

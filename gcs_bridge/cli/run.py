@@ -146,7 +146,8 @@ def _banner(args, sysid: int, plans, speed: float | None, where) -> list[str]:
 def run_command(args: argparse.Namespace) -> int:
     from gcs_bridge.mavlink.layout import LayoutError, addressing
     from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
-    from gcs_bridge.mavlink.signing import KeyStore, Signing, SigningKeyError
+    from gcs_bridge.mavlink.signing import Signing
+    from gcs_bridge.mavlink.signing_store import KeyStore, SigningKeyError
     from gcs_bridge.mavlink.telemetry import MessageCache, TelemetryContext
     from gcs_bridge.mavlink.tlog import TlogWriter
     from gcs_bridge.zenoh.mirror import make_zenoh_port

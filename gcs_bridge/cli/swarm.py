@@ -122,7 +122,7 @@ def _check_params_dir(directory: str, instances: list[int]) -> None:
 def _check_signing_key(path: str) -> None:
     """Refuse a missing or malformed swarm key before any worker binds a port
     (SigningKeyError, a ValueError, names the file, never the key)."""
-    from gcs_bridge.mavlink.signing import KeyStore, SigningKeyError
+    from gcs_bridge.mavlink.signing_store import KeyStore, SigningKeyError
 
     key, _ = KeyStore(Path(path), read_only=True).load()
     if key is None:
@@ -133,7 +133,7 @@ def swarm_command(args: argparse.Namespace) -> int:
     from gcs_bridge.mavlink.layout import MAX_INSTANCES, LayoutError, check_layout
     from gcs_bridge.swarm.placement import DIED, DONE, FAILED, KILLED, PlacementError, place_workers
     from gcs_bridge.swarm.worker import swarm_worker, worker_spec
-    from gcs_bridge.mavlink.signing import SigningKeyError
+    from gcs_bridge.mavlink.signing_store import SigningKeyError
     from gcs_bridge.zenoh.session import ZenohOptionsError
     from vehicle.airframe import AirframeError, load_airframe
     from vehicle.params import ParameterError, ParameterStore

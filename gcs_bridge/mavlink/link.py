@@ -27,6 +27,11 @@ datagram by reading their target byte (:mod:`gcs_bridge.mavlink.routing`): in
 a swarm, QGroundControl sends every vehicle's traffic to every vehicle. They
 are counted (``foreign_in``), not decoded, and are no errors in SYS_STATUS.
 
+With MAVLink 2 signing on (:mod:`gcs_bridge.mavlink.signing`), frames that
+are unsigned, signed with another key or replayed are cut out next, also
+before any decode or tlog write, and counted per reason; what is left is marked
+with pymavlink's ``get_signed()``, and every frame sent is signed.
+
 A :class:`VehicleEndpoint` is one vehicle's MAVLink side: its sans-I/O
 :class:`~gcs_bridge.mavlink.node.MavlinkNode`, its links and its place in the
 vehicle's event log. :class:`MavlinkBridge` is the runtime's Port over one or
@@ -64,7 +69,7 @@ from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
 from gcs_bridge.mavlink.routing import INCOMPAT_SIGNED, SIGNATURE_LEN, drop_foreign_frames
-from gcs_bridge.mavlink.signing import Signing, carries_key, checkpoint_all, mark_signed, screen_datagram
+from gcs_bridge.mavlink.signing import Signing, carries_key, checkpoint_all, mark_signed, screen_into
 from gcs_bridge.mavlink.telemetry import (
     DEFAULT_HOME,
     GCS_RATES_HZ,
@@ -252,20 +257,12 @@ class UdpLink:
                 self.counters.foreign_in += foreign
                 if not data:
                     continue
-            signing = self.signing
-            if signing is not None and signing.key is not None:
-                screened = screen_datagram(data, signing)   # before any decode or tlog write
-                if screened.data is not data:
-                    c = self.counters
-                    c.unsigned_in += screened.unsigned
-                    c.badsig_in += screened.bad_signature
-                    c.replayed_in += screened.replayed
-                    bad_total += screened.unframed
-                    data = screened.data
-                    if not data:
-                        continue
-            else:
-                signing = None
+            signing = self.signing if self.signing is not None and self.signing.key is not None else None
+            if signing is not None:       # signing on: rejects go before any decode or tlog write
+                data, unframed = screen_into(data, signing, self.counters)
+                bad_total += unframed
+                if not data:
+                    continue
             self.counters.datagrams_decoded += 1
             msgs, bad = self.parse_datagram(data, addr)
             bad_total += bad

@@ -40,7 +40,8 @@ from gcs_bridge.mavlink.manual import ManualControlService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.params import ParamService
-from gcs_bridge.mavlink.signing import SetupSigningService, Signing
+from gcs_bridge.mavlink.setup_signing import SetupSigningService
+from gcs_bridge.mavlink.signing import Signing
 from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, SharedSchedule, StreamScheduler, TelemetryContext
 from vehicle.interface import Event, Snapshot
 

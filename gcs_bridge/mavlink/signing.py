@@ -17,9 +17,10 @@ What it means for the vehicle:
   60 s (:data:`NEW_STREAM_WINDOW`) behind the vehicle's timestamp.
 * **The timestamp** (10 us units since 2015-01-01) of a signed frame is
   max(wall clock, last + 1, the newest accepted): monotonic, never simulated
-  time. It is kept beside the key (``<key file>.timestamp``), written at
-  start, on SETUP_SIGNING and at a clean exit, and read back as a floor.
-* **SETUP_SIGNING** (:class:`SetupSigningService`) is accepted on any link,
+  time. It is kept beside the key (``<key file>.timestamp``,
+  :mod:`gcs_bridge.mavlink.signing_store`), written at start, on SETUP_SIGNING
+  and at a clean exit, and read back as a floor.
+* **SETUP_SIGNING** (:mod:`gcs_bridge.mavlink.setup_signing`) is accepted on any link,
   only for this vehicle (or broadcast), never while armed; once a key exists it
   must itself be signed with it (the screen enforces that: it is not on the
   allow-list). An all-zero key and timestamp turn signing off. The key file is
@@ -48,12 +49,9 @@ pymavlink's signed ``pack``.
 from __future__ import annotations
 
 import enum
-import fcntl
 import hashlib
 import math
-import os
 import struct
-import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,14 +59,12 @@ from pathlib import Path
 from fastcrc.crc16 import mcrf4xx
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.mavlink.outbox import Outgoing, StatusTextEncoder
 from gcs_bridge.mavlink.routing import MAGIC_V1, MAGIC_V2, SIGNATURE_LEN, frame_target
-from vehicle.interface import Severity
+from gcs_bridge.mavlink.signing_store import KEY_LEN, KeyStore
 
 MAVLINK_EPOCH_UNIX_S = 1420070400          # 2015-01-01T00:00:00Z
 TICKS_PER_S = 100_000                      # the signing timestamp counts 10 us
 NEW_STREAM_WINDOW = 60 * TICKS_PER_S       # a new stream may start at most 60 s behind us
-KEY_LEN = 32
 INCOMPAT_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 
 # PX4 main's allow-list (message_signing.md, "Unsigned Message Allowlist"):
@@ -89,107 +85,6 @@ def timestamp_from_unix(unix_s: float) -> int:
     if not math.isfinite(unix_s) or unix_s <= MAVLINK_EPOCH_UNIX_S:
         return 0
     return int((unix_s - MAVLINK_EPOCH_UNIX_S) * TICKS_PER_S)
-
-
-class SigningKeyError(ValueError):
-    """A key file we cannot use; the message names the file, never its contents."""
-
-
-def parse_key(text: str, where: str = "key") -> bytes | None:
-    """64 hexadecimal characters (surrounding white space allowed) -> the 32-byte
-    key, or None for an all-zero key (signing off)."""
-    stripped = text.strip()
-    if len(stripped) != 2 * KEY_LEN:
-        raise SigningKeyError(f"{where}: expected {2 * KEY_LEN} hexadecimal characters, found {len(stripped)}")
-    try:
-        key = bytes.fromhex(stripped)
-    except ValueError:
-        raise SigningKeyError(f"{where}: not hexadecimal") from None
-    return None if not any(key) else key
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write, fsync, rename: a reader sees the old file or the new one, mode 0600."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o600)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    try:   # the rename itself survives a crash once the directory is synced
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-
-
-@dataclass(frozen=True, slots=True)
-class KeyStore:
-    """Where a vehicle keeps its key (hex text) and, beside it, its last
-    timestamp (decimal text, ``<key file>.timestamp``). ``read_only``: a
-    swarm's shared key (SETUP_SIGNING cannot replace it)."""
-
-    key_path: Path
-    read_only: bool = False
-
-    @property
-    def timestamp_path(self) -> Path:
-        return self.key_path.with_name(self.key_path.name + ".timestamp")
-
-    def load(self) -> tuple[bytes | None, int]:
-        """(key or None, stored timestamp). A missing key file is no key; a
-        malformed one raises SigningKeyError (before anything is bound)."""
-        try:
-            text = self.key_path.read_text(encoding="ascii", errors="replace")
-        except FileNotFoundError:
-            key = None
-        except OSError as exc:
-            raise SigningKeyError(f"{self.key_path}: {exc.strerror}") from None
-        else:
-            key = parse_key(text, str(self.key_path))
-        return key, self.load_timestamp()
-
-    def load_timestamp(self) -> int:
-        try:
-            text = self.timestamp_path.read_text(encoding="ascii").strip()
-        except (OSError, UnicodeDecodeError):
-            return 0
-        return int(text) if text.isdigit() else 0
-
-    def replace(self, key: bytes | None, timestamp: int) -> None:
-        """Store a new key (None: signing off, written as zeros as PX4 does) and its timestamp."""
-        _write_atomic(self.key_path, ((key or bytes(KEY_LEN)).hex() + "\n").encode("ascii"))
-        self.save_timestamp(timestamp)
-
-    def save_timestamp(self, timestamp: int) -> None:
-        """Keep ``timestamp`` unless the file already holds a later one (the
-        workers of a swarm share one file: the highest wins, as PX4's
-        checkpoint; they take turns on a lock of the key file)."""
-        try:
-            lock = open(self.key_path, "rb")
-        except OSError:
-            lock = None
-        try:
-            if lock is not None:
-                fcntl.flock(lock, fcntl.LOCK_EX)
-            if self.load_timestamp() >= timestamp:
-                return
-            _write_atomic(self.timestamp_path, f"{timestamp}\n".encode("ascii"))
-        finally:
-            if lock is not None:
-                lock.close()
 
 
 class Verdict(enum.Enum):
@@ -459,90 +354,16 @@ def screen_datagram(data: bytes, signing: Signing) -> Screened:
     return Screened(bytes(kept), unsigned, bad_signature, replayed, unframed)
 
 
-def checkpoint_all(signings: Iterable[Signing]) -> None:
-    """Checkpoint many vehicles at once: per key store, one write of the
-    highest timestamp (a swarm's vehicles share the swarm's store)."""
-    latest: dict[KeyStore, int] = {}
-    for signing in signings:
-        if signing.store is not None and signing.key is not None:
-            latest[signing.store] = max(latest.get(signing.store, 0), signing.timestamp)
-    for store, timestamp in latest.items():
-        try:
-            store.save_timestamp(timestamp)
-        except OSError:
-            pass
-
-
-def swarm_signings(key_file: str | None, count: int) -> list[Signing]:
-    """The signing states of ``count`` vehicles of a swarm: each its own (its
-    streams, its timestamp), all with the swarm's key from ``key_file``, which
-    SETUP_SIGNING cannot replace (one key per swarm; None: no signing)."""
-    if key_file is None:
-        return [Signing() for _ in range(count)]
-    store = KeyStore(Path(key_file), read_only=True)
-    key, stored = store.load()
-    return [Signing(key, stored + 1 if stored else 0, store=store) for _ in range(count)]
-
-
-def _crc_extra(msgid: int) -> bytes:
-    cls = mavlink2.mavlink_map.get(msgid)
-    return bytes([cls.crc_extra]) if cls is not None else b"\x00"
-
-
-@dataclass(frozen=True, slots=True)
-class Screened:
-    """A datagram after the signing screen: the frames that may be decoded, and
-    how many were rejected for each reason."""
-
-    data: bytes
-    unsigned: int = 0
-    bad_signature: int = 0
-    replayed: int = 0
-    unframed: int = 0      # a tail that does not frame, dropped whole (a bad frame, not a signing reject)
-
-    @property
-    def rejected(self) -> int:
-        return self.unsigned + self.bad_signature + self.replayed
-
-
-def screen_datagram(data: bytes, signing: Signing) -> Screened:
-    """Cut the frames ``signing`` rejects out of one datagram (call it only
-    while ``signing.active``). Frames are found by their length byte, as the
-    routing walk does; bytes that do not frame, and all after them, are
-    dropped whole (``unframed``): a resyncing parser must never find an
-    unchecked frame in them."""
-    n = len(data)
-    pos = 0
-    kept: bytearray | None = None
-    kept_from = 0
-    counts = {Verdict.UNSIGNED: 0, Verdict.BAD_SIGNATURE: 0, Verdict.REPLAYED: 0}
-    while pos < n:
-        framed = frame_target(data, pos)
-        if framed is None:
-            break
-        end = framed[0]
-        verdict = signing.check(data, pos, end)
-        if verdict in counts:
-            counts[verdict] += 1
-            if kept is None:
-                kept = bytearray()
-            kept += data[kept_from:pos]
-            kept_from = end
-        pos = end
-    unframed = 0
-    if pos < n:
-        # bytes the walk cannot frame are dropped whole: a resyncing parser could
-        # find an unchecked frame inside them
-        unframed = 1
-        if kept is None:
-            kept = bytearray()
-        kept += data[kept_from:pos]
-        kept_from = n
-    if kept is None:
-        return Screened(data)
-    kept += data[kept_from:]
-    return Screened(bytes(kept), counts[Verdict.UNSIGNED], counts[Verdict.BAD_SIGNATURE], counts[Verdict.REPLAYED],
-                    unframed)
+def screen_into(data: bytes, signing: Signing, counters) -> tuple[bytes, int]:
+    """:func:`screen_datagram`, counted into a link's counters (``unsigned_in``,
+    ``badsig_in``, ``replayed_in``): (what may be decoded, bad tails dropped)."""
+    screened = screen_datagram(data, signing)
+    if screened.data is data:
+        return data, 0
+    counters.unsigned_in += screened.unsigned
+    counters.badsig_in += screened.bad_signature
+    counters.replayed_in += screened.replayed
+    return screened.data, screened.unframed
 
 
 def mark_signed(msg: mavlink2.MAVLink_message) -> None:
@@ -558,35 +379,3 @@ def mark_signed(msg: mavlink2.MAVLink_message) -> None:
 def carries_key(msg: mavlink2.MAVLink_message) -> bool:
     """Whether a message holds a signing key (it must never reach the tlog)."""
     return msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_SETUP_SIGNING
-
-
-class SetupSigningService:
-    """SETUP_SIGNING, sans-I/O: ``handle(msg, now_s, peer, armed)`` -> STATUSTEXT
-    replies to the sender (the message has no ACK of its own). The screen has
-    already refused an unsigned SETUP_SIGNING when a key exists."""
-
-    def __init__(self, signing: Signing, sysid: int, compid: int, texts: StatusTextEncoder) -> None:
-        self.signing = signing
-        self.sysid = sysid
-        self.compid = compid
-        self.texts = texts
-        self.results: dict[SetupResult, int] = {}
-
-    def handle(self, msg: mavlink2.MAVLink_setup_signing_message, now_s: float, peer, armed: bool) -> list[Outgoing]:
-        if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, self.compid):
-            return []                                   # another system's key: not ours to apply
-        if self.signing.active and not msg.get_signed():     # (the screen drops these first)
-            return self._reply(Severity.WARNING, "Signing: SETUP_SIGNING must be signed with the current key", peer)
-        if armed:
-            result = SetupResult.REFUSED_ARMED
-        else:
-            result = self.signing.setup(bytes(msg.secret_key), int(msg.initial_timestamp))
-        self.results[result] = self.results.get(result, 0) + 1
-        severity = Severity.INFO if result in (SetupResult.KEY_ACCEPTED, SetupResult.SIGNING_DISABLED) else Severity.WARNING
-        note = ""
-        if result is SetupResult.KEY_ACCEPTED and self.signing.store is None:
-            note = " (not stored: no key file)"
-        return self._reply(severity, f"Signing: {result.value}{note}", peer)
-
-    def _reply(self, severity: Severity, text: str, peer) -> list[Outgoing]:
-        return [Outgoing(m, peer) for m in self.texts.encode(severity, text)]
