@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -28,7 +30,15 @@ from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.node import Peer
 from gcs_bridge.mavlink.outbox import StatusTextEncoder
 from gcs_bridge.mavlink.setup_signing import SetupSigningService
-from gcs_bridge.mavlink.signing import NEW_STREAM_WINDOW, SetupResult, Signing, Verdict, screen_datagram, timestamp_from_unix
+from gcs_bridge.mavlink.signing import (
+    NEW_STREAM_WINDOW,
+    UNSIGNED_ALLOWED,
+    SetupResult,
+    Signing,
+    Verdict,
+    screen_datagram,
+    timestamp_from_unix,
+)
 from gcs_bridge.mavlink.signing_store import KeyStore, SigningKeyError
 from gcs_bridge.zenoh.signing_gate import REFUSED, SignedOnlyCommands
 from vehicle.interface import Arm, CommandResult, Result
@@ -170,6 +180,36 @@ def test_screen_datagram_keeps_only_accepted_frames_and_drops_a_tail_it_cannot_f
     assert tail.data == b"" and tail.unframed == 1
     fine = arm_frame(good)
     assert screen_datagram(fine, vehicle).data is fine                    # nothing cut: the same bytes
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(
+    st.sampled_from(["signed", "unsigned", "wrong", "heartbeat", "v1"]),
+    st.binary(max_size=40)), max_size=8), st.integers(min_value=0, max_value=300))
+def test_whatever_arrives_only_signed_or_allow_listed_frames_reach_the_parser(pieces, cut):
+    """Frames of every kind and junk, in any order, truncated anywhere: the screen
+    never raises, and a robust parser finds nothing in what it keeps but frames
+    signed with the key and PX4's allow-list."""
+    vehicle = Signing(KEY, wall_clock=lambda: WALL_S)
+    good, wrong, none = client(KEY, timestamp=WALL_TS + 1), client(OTHER_KEY, link_id=7), client(None)
+    cmd = mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    make = {
+        "signed": lambda: cmd.pack(good),
+        "unsigned": lambda: cmd.pack(none),
+        "wrong": lambda: cmd.pack(wrong),
+        "heartbeat": lambda: mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(none),
+        "v1": lambda: cmd.pack(none, force_mavlink1=True),
+    }
+    data = b"".join(make[p]() if isinstance(p, str) else p for p in pieces)
+    data = data[:len(data) - cut] if cut < len(data) else data
+    kept = screen_datagram(data, vehicle).data
+    parser = mavlink2.MAVLink(None, 0, 0)
+    parser.robust_parsing = True
+    for m in parser.parse_buffer(kept) or []:
+        if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN"):
+            continue
+        buf = m.get_msgbuf()
+        assert m.get_msgId() in UNSIGNED_ALLOWED or (buf[0] == 0xFD and buf[2] & 1), m
 
 
 # ---- the key file and SETUP_SIGNING ---------------------------------------------

@@ -52,6 +52,7 @@ import enum
 import hashlib
 import math
 import struct
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,8 +124,6 @@ class Signing:
 
     def __init__(self, key: bytes | None = None, timestamp: int = 0, *, store: KeyStore | None = None,
                  wall_clock: Callable[[], float] | None = None) -> None:
-        import time
-
         if key is not None and len(key) != KEY_LEN:
             raise ValueError(f"a signing key is {KEY_LEN} bytes, got {len(key)}")
         self.store = store
