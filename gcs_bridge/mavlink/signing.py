@@ -154,11 +154,14 @@ class Signing:
         return self._verifier.signing.timestamp
 
     def _set_key(self, key: bytes | None, timestamp: int) -> None:
+        """A new key starts with no streams; the same key keeps them (its replays stay replays)."""
         s = self._verifier.signing
-        self.key = key if key and any(key) else None
-        s.secret_key = self.key
+        key = key if key and any(key) else None
+        if key != self.key:
+            s.stream_timestamps = {}
+        self.key = key
+        s.secret_key = key
         s.timestamp = timestamp
-        s.stream_timestamps = {}
 
     # ---- incoming -------------------------------------------------------------
 
