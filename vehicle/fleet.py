@@ -273,7 +273,7 @@ class FleetVehicle:
         self.airframe = airframe
         self.params = params
         self.plans = PlanStore()      # mission, geofence, rally: this vehicle's own
-        self.modes = FlightModes(params, on_dirty=lambda: fleet._mark_dirty(index))
+        self.modes = FlightModes(params, on_dirty=lambda: fleet._mark_dirty(index), plans=self.plans)
         self._plant_params = plant_params
         self._events = ModeEvents(self.modes)
         self._snapshot: Snapshot | None = None

@@ -26,6 +26,7 @@ class FlightMode(enum.Enum):
     HOLD = (4, 3)        # AUTO.LOITER ("Hold" in QGroundControl)
     RTL = (4, 5)         # AUTO.RTL
     LAND = (4, 6)        # AUTO.LAND
+    MISSION = (4, 4)     # AUTO.MISSION: flies the vehicle's mission (vehicle.mission_exec)
 
     @property
     def px4_custom_mode(self) -> int:
@@ -234,12 +235,21 @@ class SetMode:
 
 
 @dataclass(frozen=True, slots=True)
+class StartMission:
+    """MAV_CMD_MISSION_START: arm if needed and fly the mission in AUTO.MISSION, from
+    ``first_seq`` (None: the current item) to ``last_seq`` (None: the end)."""
+
+    first_seq: int | None = None
+    last_seq: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class SetpointCommand:
     setpoint: Setpoint | AttitudeSetpoint
 
 
 Command = (Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand | ManualControl
-           | Reposition | ChangeSpeed)
+           | Reposition | ChangeSpeed | StartMission)
 
 
 # ---- what comes out ----------------------------------------------------------
@@ -261,6 +271,31 @@ class Counters:
     setpoints_rejected: int = 0
     physics_steps: int = 0
     control_steps: int = 0
+
+
+class MissionState(enum.IntEnum):
+    """Same numbers as MAVLink's MISSION_STATE (MISSION_CURRENT.mission_state)."""
+
+    UNKNOWN = 0
+    NO_MISSION = 1
+    NOT_STARTED = 2
+    ACTIVE = 3
+    PAUSED = 4
+    COMPLETE = 5
+
+
+@dataclass(frozen=True, slots=True)
+class MissionProgress:
+    """The mission as a ground station sees it. ``reached``: the most recent items
+    reached (oldest first, at most vehicle.mission_exec.REACHED_KEPT), ``reached_count`` the number ever
+    reached, so a reader that saw count c sends the last (count - c) of ``reached``."""
+
+    current_seq: int = 0
+    total: int = 0
+    state: MissionState = MissionState.NO_MISSION
+    in_mission_mode: bool = False
+    reached: tuple[int, ...] = ()
+    reached_count: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -288,6 +323,7 @@ class Snapshot:
     battery: Battery
     setpoint: Setpoint | AttitudeSetpoint | None   # the active OFFBOARD setpoint, if any
     counters: Counters = field(default_factory=Counters)
+    mission: MissionProgress = field(default_factory=MissionProgress)   # AUTO.MISSION's progress
 
     @property
     def time_boot_ms(self) -> int:

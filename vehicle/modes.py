@@ -45,9 +45,12 @@ from vehicle.interface import (
     Setpoint,
     SetpointCommand,
     Severity,
+    StartMission,
     Takeoff,
 )
+from vehicle.mission_exec import MissionAction, MissionExecutor
 from vehicle.params import ParameterStore, ParamValues
+from vehicle.plan import PlanStore
 from vehicle.setpoints import (
     NedAttitude,
     NedSetpoint,
@@ -91,9 +94,11 @@ class RtlPhase(enum.Enum):
 
 
 class FlightModes:
-    def __init__(self, params: ParameterStore, on_dirty: Callable[[], None] | None = None) -> None:
+    def __init__(self, params: ParameterStore, on_dirty: Callable[[], None] | None = None,
+                 plans: PlanStore | None = None) -> None:
         """``on_dirty`` is called whenever a decision becomes due outside the watch
-        (a command, a setpoint, a parameter change): a swarm marks the vehicle."""
+        (a command, a setpoint, a parameter change, a plan change): a swarm marks
+        the vehicle. ``plans``: the vehicle's own, flown in AUTO.MISSION."""
         self.params = params
         self.armed = False
         self.mode = FlightMode.HOLD
@@ -130,6 +135,8 @@ class FlightModes:
         self._rtl_z = 0.0
         self._initialized = False
         params.subscribe(lambda name: self._mark_dirty())
+        self.mission = MissionExecutor(PlanStore() if plans is None else plans, self.notify)
+        self.mission.plans.subscribe(self._mark_dirty)
 
     def _mark_dirty(self) -> None:
         self.dirty = True
@@ -194,8 +201,14 @@ class FlightModes:
         if isinstance(command, ReturnToLaunch):
             self._enter(FlightMode.RTL, now, est)
             return CommandResult(Result.ACCEPTED)
+        if isinstance(command, StartMission):
+            return self._start_mission(command, now, est, pv)
         if isinstance(command, SetMode):
             mode = command.mode
+            if mode is FlightMode.MISSION and mode is not self.mode:
+                reason = self.mission.start(now, est, pv, self.landed)
+                if reason:
+                    return CommandResult(Result.DENIED, reason)
             if mode is FlightMode.OFFBOARD and not self._stream_ok(now, pv):
                 return CommandResult(Result.TEMPORARILY_REJECTED,
                                      "Offboard denied: stream setpoints (> 2 Hz) before switching")
@@ -214,6 +227,31 @@ class FlightModes:
             self._cruise_mps = speed
             return CommandResult(Result.ACCEPTED)
         return CommandResult(Result.UNSUPPORTED, f"unsupported command {type(command).__name__}")
+
+    def _start_mission(self, command: StartMission, now: float, est: Estimate, pv: ParamValues) -> CommandResult:
+        """PX4's commander: MISSION_START switches to AUTO.MISSION and arms."""
+        if not self.armed and self.mode in (FlightMode.LAND, FlightMode.RTL) and not self.landed:
+            return CommandResult(Result.TEMPORARILY_REJECTED, "Mission start denied")
+        reason = self.mission.start(now, est, pv, self.landed, command.first_seq, command.last_seq)
+        if reason:
+            return CommandResult(Result.DENIED, reason)
+        if not self.armed:
+            if not self.landed:
+                return CommandResult(Result.TEMPORARILY_REJECTED, "Mission start denied: not landed")
+            self._arm(now, est)
+        self._enter(FlightMode.MISSION, now, est)
+        return CommandResult(Result.ACCEPTED)
+
+    def _fly_mission(self, now: float, est: Estimate, pv: ParamValues) -> None:
+        """The mission executor's decision (AUTO.MISSION, armed), or its look at a changed plan."""
+        if self.mode is FlightMode.MISSION and self.armed:
+            action = self.mission.step(now, est, self.z_ref, pv, self.landed)
+        else:
+            action = self.mission.plan_changed(now, self.landed, pv, est)
+        if action is MissionAction.RTL:
+            self._enter(FlightMode.RTL, now, est)
+        elif action is MissionAction.HOLD:
+            self._enter(FlightMode.HOLD, now, est)
 
     def _reposition(self, rp: Reposition, now: float, est: Estimate) -> CommandResult:
         """PX4's reposition: a new hold point, reached at the given speed."""
@@ -323,6 +361,12 @@ class FlightModes:
             self._capture_hold(est)
             if self.landed:
                 self._set_z_ref(est.z)
+        if mode is FlightMode.MISSION:
+            self._capture_hold(est)
+            if self.landed:
+                self._set_z_ref(est.z)
+        elif previous is FlightMode.MISSION:
+            self.mission.pause()            # HOLD (or any mode) pauses; the current item stays
         if mode is FlightMode.RTL:
             # PX4: return at RTL_RETURN_ALT, or higher if already higher
             self._rtl_phase = RtlPhase.CLIMB
@@ -380,6 +424,7 @@ class FlightModes:
         if self.mode is FlightMode.OFFBOARD and now - self._setpoint_time_s > pv["COM_OF_LOSS_T"]:
             self._enter(FlightMode.HOLD, now, est)
             self.notify(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
+        self._fly_mission(now, est, pv)
         if self.armed:
             self._transitions(now, est)
             self.guidance = self._guidance(est, pv)
@@ -446,6 +491,10 @@ class FlightModes:
             return LandedState.TAKEOFF
         if self.mode is FlightMode.LAND or (self.mode is FlightMode.RTL and self._rtl_phase is RtlPhase.LAND):
             return LandedState.LANDING
+        if self.mode is FlightMode.MISSION and self.mission.taking_off():
+            return LandedState.TAKEOFF
+        if self.mode is FlightMode.MISSION and self.mission.landing():
+            return LandedState.LANDING
         return LandedState.IN_AIR
 
     def _watch(self, pv: ParamValues, est: Estimate) -> Watch:
@@ -471,6 +520,9 @@ class FlightModes:
             return Watch(at_s=at_s, z_at_most_m=self._rtl_z + _RTL_CLIMB_TOL_M, **ground)
         if self.armed and self.mode is FlightMode.RTL and self._rtl_phase is RtlPhase.RETURN:
             return Watch(at_s=at_s, near_radius_m=_RTL_HOME_RADIUS_M, near_speed_mps=_RTL_HOME_SPEED_MPS, **ground)
+        if self.armed and self.mode is FlightMode.MISSION:
+            ends = self.mission.watch_fields(pv, est)
+            return Watch(at_s=min(at_s, ends.pop("at_s", math.inf)), **ends, **ground)
         return Watch(at_s=at_s, **ground)
 
     # -- guidance: what the reference does until the next decision --
@@ -483,6 +535,8 @@ class FlightModes:
                     yaw_law=YawLaw.HOLD)
         if mode is FlightMode.TAKEOFF:
             return Guidance(True, ZLaw.RAMP, -self._takeoff_alt_m, pv["MPC_TKO_SPEED"], dn, kz, **hold)
+        if mode is FlightMode.MISSION:
+            return self.mission.guidance(est, pv, self.landed, cruise)
         if self.landed and mode is not FlightMode.OFFBOARD and not (mode in STICK_MODES and self._throttle_up()):
             return Guidance(flying=False)                # idle on the ground (sticks: until throttle up)
         if mode is FlightMode.HOLD:

@@ -83,6 +83,11 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("MPC_HOLD_DZ", 0.1, 0.0, 1.0, "", "stick deadzone: inside it a stick is centred"),
     ParamDef("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "disarm this long after landing (-1: never)"),
     ParamDef("COM_DISARM_PRFLT", 10.0, -1.0, 60.0, "s", "disarm if armed on the ground without takeoff (-1: never)"),
+    # -- missions (PX4's navigator; NAV_ACC_RAD as PX4's multicopter defaults set it) --
+    ParamDef("NAV_ACC_RAD", 2.0, 0.05, 200.0, "m", "waypoint acceptance radius (an item's param2 of 0 uses this)"),
+    ParamDef("NAV_MC_ALT_RAD", 0.8, 0.05, 200.0, "m", "waypoint acceptance altitude, multicopter"),
+    ParamDef("MIS_DIST_1WP", 900.0, 0.0, 10000.0, "m", "the first waypoint must be nearer home than this (0: no check)"),
+    ParamDef("MIS_TKO_LAND_REQ", 0.0, 0.0, 4.0, "", "mission requires 0 nothing, 1 takeoff, 2 landing, 3 both, 4 both or neither", integer=True),
 )
 
 _BY_NAME = {p.name: p for p in PARAMS}

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
@@ -104,6 +105,11 @@ class PlanStore:
 
     _plans: dict[PlanKind, Plan] = field(default_factory=lambda: {k: Plan(k) for k in PlanKind})
     version: int = 0
+    _listeners: list[Callable[[], None]] = field(default_factory=list)
+
+    def subscribe(self, listener: Callable[[], None]) -> None:
+        """Call ``listener()`` after every change (the flight modes then decide again)."""
+        self._listeners.append(listener)
 
     def get(self, kind: PlanKind) -> Plan:
         return self._plans[kind]
@@ -114,6 +120,8 @@ class PlanStore:
                              f"got {len(plan.items)}")
         self._plans[plan.kind] = plan
         self.version += 1
+        for listener in self._listeners:
+            listener()
 
     def clear(self, kind: PlanKind) -> None:
         self.replace(Plan(kind))

@@ -90,7 +90,7 @@ class Vehicle(SteppedTime):
         self._wind_now = (0.0, 0.0, 0.0)
         self.plant = FullPlant(airframe, initial_state(initial_yaw_rad), dt_s=self.dt_s, body_drag=body_drag)
         self.controller = Controller(airframe)
-        self.modes = FlightModes(self.params)
+        self.modes = FlightModes(self.params, plans=self.plans)
         self._gains_for: ParamValues | None = None
         self._gains: Gains | None = None
         self._output: ControlOutput | None = None
@@ -244,4 +244,5 @@ def build_snapshot(time_s: float, state, acceleration_ned_mps2, voltages_v, af: 
         battery=battery,
         setpoint=modes.active_setpoint if modes.mode is FlightMode.OFFBOARD else None,
         counters=Counters(modes.commands_rejected, modes.setpoints_rejected, steps, control_steps),
+        mission=modes.mission.progress,
     )
