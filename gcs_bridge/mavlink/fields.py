@@ -51,6 +51,7 @@ MODE_FLAGS: dict[FlightMode, int] = {
     FlightMode.HOLD: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
     FlightMode.RTL: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
     FlightMode.LAND: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
+    FlightMode.MISSION: mavlink2.MAV_MODE_FLAG_AUTO_ENABLED,
 }
 BASE_MODE_FLAGS = (
     mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

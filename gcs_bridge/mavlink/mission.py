@@ -57,7 +57,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, addressed_to_us
 from gcs_bridge.mavlink.telemetry import TelemetryContext
-from vehicle.interface import CommandResult, Result, Severity
+from vehicle.interface import CommandResult, MissionProgress, Result, Severity
 from vehicle.plan import MAX_ITEMS, AltitudeReference, GeoPoint, Plan, PlanItem, PlanKind, PlanStore
 
 M = mavlink2
@@ -251,6 +251,7 @@ class MissionService:
         self._rate = 1.0
         self._now_s = 0.0
         self.counters = MissionCounters()
+        self._progress: MissionProgress | None = None    # the executor's, from the latest snapshot
 
     # ---- helpers -----------------------------------------------------------
 
@@ -281,8 +282,32 @@ class MissionService:
     def mission_current(self) -> mavlink2.MAVLink_mission_current_message:
         mission = self.plans.get(PlanKind.MISSION)
         total = len(mission.items) if mission.items else 0xFFFF     # PX4: UINT16_MAX for "no mission"
-        return M.MAVLink_mission_current_message(mission.current_seq, total, M.MISSION_STATE_NOT_STARTED
-                                                 if mission.items else M.MISSION_STATE_NO_MISSION, 0)
+        p = self._progress
+        if p is None or p.total != len(mission.items):      # no snapshot since the plan changed
+            state = M.MISSION_STATE_NOT_STARTED if mission.items else M.MISSION_STATE_NO_MISSION
+            mode = 0                                        # unknown
+        else:
+            state = int(p.state)
+            mode = 1 if p.in_mission_mode else 2            # MISSION_CURRENT.mission_mode: in / suspended
+        return M.MAVLink_mission_current_message(mission.current_seq, total, state, mode)
+
+    def track(self, progress: MissionProgress) -> list[Outgoing]:
+        """The executor's progress from a snapshot: MISSION_ITEM_REACHED for each item
+        reached since the last look, MISSION_CURRENT when the item or the state changed
+        (PX4's mission manager sends both on every mission_result update)."""
+        before = self._progress
+        self._progress = progress
+        if before is None:
+            return []
+        out: list[Outgoing] = []
+        new = progress.reached_count - before.reached_count
+        if new > 0:
+            out += [Outgoing(M.MAVLink_mission_item_reached_message(seq), EVERYONE)
+                    for seq in progress.reached[-new:]]
+        if (before.current_seq, before.state, before.in_mission_mode) != (
+                progress.current_seq, progress.state, progress.in_mission_mode) or new > 0:
+            out.append(Outgoing(self.mission_current(), EVERYONE))
+        return out
 
     # ---- sans-I/O interface -------------------------------------------------
 

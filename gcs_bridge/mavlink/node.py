@@ -28,6 +28,8 @@ from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.flyview import FlyViewCommands
+from gcs_bridge.mavlink.home_frame import HomeFrame
+from gcs_bridge.mavlink.mission_start import MissionStartCommand
 from gcs_bridge.mavlink.manual import ManualControlService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
@@ -149,6 +151,10 @@ class MavlinkNode:
         self.mission = MissionService(ctx, self.texts, getattr(vehicle, "plans", None))   # the vehicle's own plans
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
+        self.mission_start = MissionStartCommand(self.commands)
+        modes = getattr(vehicle, "modes", None)
+        if modes is not None:                   # the executor flies in NED from this home
+            modes.mission.set_local_frame(HomeFrame(ctx))
         self.ftp = FtpService(ctx)
         self.counters = NodeCounters()
 
@@ -229,6 +235,7 @@ class MavlinkNode:
         out.extend(self.params.on_timer(now_s))
         out.extend(self.offboard.on_timer(now_s))
         out.extend(self.manual.on_timer(now_s))
+        out.extend(self.mission.track(snapshot.mission))
         out.extend(self.mission.on_timer(now_s))
         self.counters.sent += len(out)
         return out
