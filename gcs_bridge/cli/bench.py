@@ -16,6 +16,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--swarm", action="store_true",
                    help="the batched core instead: cost per vehicle-step and real-time factor for "
                         "N = 1, 10, 100, 1000, 10000 flying vehicles, beside the single vehicle's")
+    p.add_argument("--mission", action="store_true",
+                   help="with --swarm: N = 1000 vehicles flying a mission beside N = 1000 hovering (AUTO.MISSION's cost)")
     p.set_defaults(func=run_bench_command)
 
 
@@ -48,6 +50,12 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
 
 def _swarm(args: argparse.Namespace) -> int:
+    if args.mission:
+        from gcs_bridge.cli.bench_mission import bench_swarm_mission, print_swarm_mission
+
+        mission = bench_swarm_mission()
+        print(json.dumps(mission)) if args.json else print_swarm_mission(mission)
+        return 0
     from vehicle.bench import bench_swarm
 
     result = bench_swarm()
