@@ -38,7 +38,7 @@ class FlightMode(enum.Enum):
         """The mode for PX4's (main, sub) numbers, or None if we do not fly it.
 
         POSCTL sub modes (orbit, slow) are read as POSCTL. AUTO with sub mode 0
-        is AUTO.MISSION in PX4's Commander; with no missions here it is None.
+        is None (PX4's Commander reads it as AUTO.MISSION; here AUTO.MISSION is sub mode 4).
         """
         if main_mode == 3:
             return cls.POSCTL
