@@ -185,6 +185,16 @@ def test_waypoint_radius_hold_time_speed_and_yaw():
     assert v.snapshot().mission.reached == (0, 1, 2, 3, 4, 5)
 
 
+def test_mission_start_from_a_first_to_a_last_item():
+    v = flying_vehicle(at(TAKEOFF, 0, 0, 5), at(WAYPOINT, 10, 0, 5), at(WAYPOINT, 10, 10, 5), at(LAND, 0, 10, 0))
+    assert v.submit(StartMission(first_seq=1, last_seq=2)).accepted
+    run_until(v, lambda s: s.mission.state is MissionState.COMPLETE, 100.0)
+    assert v.snapshot().mission.reached == (1, 2)                  # a takeoff first (PX4 inserts it), not item 0
+    v.run_for(3.0)
+    n, e, d = v.snapshot().position_ned_m
+    assert math.hypot(n - 10.0, e - 10.0) < 0.5 and d < -4.0      # loitering at the last item asked for
+
+
 def test_a_current_item_moved_by_the_operator_is_flown_to():
     v = flying_vehicle(at(TAKEOFF, 0, 0, 5), at(WAYPOINT, 30, 0, 5), at(WAYPOINT, 0, 15, 5), at(LAND, 0, 15, 0))
     assert v.submit(StartMission()).accepted
@@ -232,3 +242,50 @@ def test_a_fleet_flies_missions_per_vehicle_deciding_rarely():
     # per vehicle a few hundred decisions over ~30 s of flight (7500 control steps each)
     control_steps = fleet.time_s * 250.0
     assert (fleet.decisions - before) / 3 < 0.1 * control_steps
+
+
+# ---- the bridge only translates ------------------------------------------------------
+
+
+def test_progress_becomes_mission_current_and_one_item_reached_each():
+    from pymavlink.dialects.v20 import common as M
+
+    from gcs_bridge.mavlink.mission import REACHED_REPEATS, MissionService
+    from gcs_bridge.mavlink.outbox import StatusTextEncoder
+    from vehicle.interface import MissionProgress
+
+    v = flying_vehicle(at(TAKEOFF, 0, 0, 5), do(CAM_TRIGG_DIST, 25, 0, 1), do(DO_CHANGE_SPEED, 1, 3, -1),
+                       at(WAYPOINT, 10, 0, 5))
+    svc = MissionService(CTX, StatusTextEncoder(), v.plans, wall_clock=lambda: 0.0)
+    assert svc.track(v.snapshot().mission) == []                 # the first look: a baseline
+    assert v.submit(StartMission()).accepted
+    sent = []
+    for _ in range(400):
+        v.run_for(0.05)
+        sent += [o.message for o in svc.track(v.snapshot().mission)]
+        if v.snapshot().mission.state is MissionState.COMPLETE:
+            break
+    reached = [m.seq for m in sent if m.get_type() == "MISSION_ITEM_REACHED"]
+    assert reached == [0, 1, 2, 3]                               # the DO items too, in order, once each
+    currents = [(m.seq, m.mission_state, m.mission_mode) for m in sent if m.get_type() == "MISSION_CURRENT"]
+    assert (0, M.MISSION_STATE_ACTIVE, 1) in currents and currents[-1] == (3, M.MISSION_STATE_COMPLETE, 1)
+    assert all(m.total == 4 for m in sent if m.get_type() == "MISSION_CURRENT")
+    # the slow ticks repeat the last reached item, REACHED_REPEATS times
+    repeats = [o.message for t in range(1, 6) for o in svc.on_timer(100.0 + t)]
+    assert [m.seq for m in repeats if m.get_type() == "MISSION_ITEM_REACHED"] == [3] * REACHED_REPEATS
+    paused = MissionProgress(3, 4, MissionState.PAUSED, False, (0, 1, 2, 3), 4)
+    (out,) = svc.track(paused)
+    assert (out.message.mission_state, out.message.mission_mode) == (M.MISSION_STATE_PAUSED, 2)
+
+
+def test_mission_start_reads_px4s_params():
+    from gcs_bridge.mavlink.commands import CommandArgs
+    from gcs_bridge.mavlink.mission_start import start_mission_from
+
+    def args(p1, p2):
+        return CommandArgs(300, (p1, p2, 0.0, 0.0, 0.0, 0.0, 0.0), None)
+    assert start_mission_from(args(0, 0)) == StartMission(0, None)          # QGC's 0/0: the whole mission
+    assert start_mission_from(args(-1, 0)) == StartMission(None, None)
+    assert start_mission_from(args(math.nan, math.nan)) == StartMission(None, None)
+    assert start_mission_from(args(2, 4)) == StartMission(2, 4)
+    assert "not an item number" in start_mission_from(args(1.5, 0))

@@ -92,7 +92,8 @@ def test_qgc_flies_a_six_item_mission_to_the_landing(mavquad_vehicle, gcs_factor
             assert m.total == 6
             states.add(m.mission_state)
         elif kind == "MISSION_ITEM_REACHED":
-            reached.append(m.seq)
+            if not reached or reached[-1] != m.seq:      # PX4 repeats the last one on its slow ticks
+                reached.append(m.seq)
         elif kind == "LOCAL_POSITION_NED":
             for i, (n, e) in targets.items():
                 closest[i] = min(closest[i], math.hypot(m.x - n, m.y - e))

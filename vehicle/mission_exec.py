@@ -243,6 +243,7 @@ class MissionExecutor:
         self.feasibility: str | None = "Mission rejected: no mission"
         self._now_s = 0.0               # the last decision's time (the watch's poll timers)
         self._progress = MissionProgress()
+        self.moving_current = False     # True while the executor itself moves the current item
 
     def set_local_frame(self, frame: LocalFrame) -> None:
         """Where home is on the globe (the outside world knows; see the module doc)."""
@@ -405,7 +406,11 @@ class MissionExecutor:
         self._seq = seq
         mission = self.plans.get(PlanKind.MISSION)
         if mission.current_seq != seq and 0 <= seq < len(mission.items):
-            self.plans.set_current(seq)
+            self.moving_current = True      # our own change: no new decision is due for it
+            try:
+                self.plans.set_current(seq)
+            finally:
+                self.moving_current = False
         self._seen_version = self.plans.version
         self._items = self.plans.get(PlanKind.MISSION).items
 

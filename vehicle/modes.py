@@ -136,7 +136,7 @@ class FlightModes:
         self._initialized = False
         params.subscribe(lambda name: self._mark_dirty())
         self.mission = MissionExecutor(PlanStore() if plans is None else plans, self.notify)
-        self.mission.plans.subscribe(self._mark_dirty)
+        self.mission.plans.subscribe(lambda: None if self.mission.moving_current else self._mark_dirty())
 
     def _mark_dirty(self) -> None:
         self.dirty = True

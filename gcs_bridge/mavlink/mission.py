@@ -39,8 +39,11 @@ or a test provides it) and reads it in handle/on_timer; RETRY_S and TIMEOUT_S
 are wall seconds. ``now_s`` is simulated time, as for every service:
 MISSION_CURRENT goes to every client on each change of the mission or its
 current item, and streams at CURRENT_RATE_HZ of simulated time while there is
-a mission (the stream table's encoders see only the Snapshot, which does not
-carry the plan, so this service sends it itself, as PX4's mission manager does). ``deadline()``
+a mission (this service sends it itself, as PX4's mission manager does, since
+the swarm's batch encoders have no plan columns). The mission state and the
+items reached are the executor's (``Snapshot.mission``, handed to
+:meth:`MissionService.track`): a MISSION_ITEM_REACHED per item reached, the
+last one repeated on the next REACHED_REPEATS ticks as PX4 does. ``deadline()``
 is in simulated time too (the runtime's timers are); for a wall timer it is the
 wall time left scaled by the simulated-per-wall rate observed across calls, and
 ``on_timer`` checks the wall clock, so an early wake-up only re-arms.
@@ -65,6 +68,7 @@ M = mavlink2
 RETRY_S = 0.25          # wall: PX4's MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT
 TIMEOUT_S = 5.0         # wall: PX4's MAVLINK_MISSION_PROTOCOL_TIMEOUT_DEFAULT
 CURRENT_RATE_HZ = 1.0   # simulated: MISSION_CURRENT stream
+REACHED_REPEATS = 2     # the last MISSION_ITEM_REACHED again on this many MISSION_CURRENT ticks (PX4)
 _MIN_DEADLINE_STEP_S = 0.001   # simulated: never re-arm a wall timer closer than this
 
 HANDLED = frozenset({
@@ -252,6 +256,7 @@ class MissionService:
         self._now_s = 0.0
         self.counters = MissionCounters()
         self._progress: MissionProgress | None = None    # the executor's, from the latest snapshot
+        self._reached_repeats = 0     # PX4 repeats the last MISSION_ITEM_REACHED on its slow ticks (lossy links)
 
     # ---- helpers -----------------------------------------------------------
 
@@ -304,6 +309,7 @@ class MissionService:
         if new > 0:
             out += [Outgoing(M.MAVLink_mission_item_reached_message(seq), EVERYONE)
                     for seq in progress.reached[-new:]]
+            self._reached_repeats = REACHED_REPEATS
         if (before.current_seq, before.state, before.in_mission_mode) != (
                 progress.current_seq, progress.state, progress.in_mission_mode) or new > 0:
             out.append(Outgoing(self.mission_current(), EVERYONE))
@@ -532,6 +538,10 @@ class MissionService:
         out: list[Outgoing] = []
         if now_s + 1e-12 >= self._next_current_s and self.plans.get(PlanKind.MISSION).items:
             out.append(Outgoing(self.mission_current(), EVERYONE))
+            p = self._progress
+            if self._reached_repeats > 0 and p is not None and p.reached:
+                self._reached_repeats -= 1
+                out.append(Outgoing(M.MAVLink_mission_item_reached_message(p.reached[-1]), EVERYONE))
             step = 1.0 / CURRENT_RATE_HZ
             self._next_current_s += step * max(1, math.floor((now_s - self._next_current_s) / step) + 1)
         t = self._transfer
