@@ -7,7 +7,8 @@ MISSION_CURRENT advancing, a MISSION_ITEM_REACHED for every item, the vehicle's
 position (LOCAL_POSITION_NED at 50 Hz, asked with SET_MESSAGE_INTERVAL) passing
 within the acceptance radius of every waypoint, and the landing at the end.
 HOLD pauses and AUTO.MISSION resumes at the current item. Every loop is bounded
-in messages and wall time; no sleeps. Instances 640-645 belong to this module.
+in messages and wall time; no sleeps. Instances 640-642 and a swarm on 650-652
+belong to this module.
 """
 
 from __future__ import annotations
@@ -150,3 +151,33 @@ def test_infeasible_mission_is_reported_on_upload_and_start_is_denied(mavquad_ve
     assert set_mode(g, sid, MISSION_MODE) == M.MAV_RESULT_DENIED
     hb = g.recv({"HEARTBEAT"})
     assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_each_vehicle_of_a_swarm_flies_its_own_mission(mavquad_swarm):
+    """`mavquad swarm` (one worker, instances 650-652): two vehicles get different missions,
+    the third none; each flies its own to the landing, the third stays on the ground."""
+    swarm = mavquad_swarm(3, instance_base=650, workers=1, speed=5)
+    gcs = {i: Gcs(addressing(i).gcs_bind, addressing(i).sysid) for i in (650, 651, 652)}
+    try:
+        lands = {650: (8.0, 0.0), 651: (0.0, 8.0)}
+        for i, (n, e) in lands.items():
+            sid = addressing(i).sysid
+            items = [item_at(sid, 0, M.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 4.0),
+                     item_at(sid, 1, M.MAV_CMD_NAV_WAYPOINT, n, e, 4.0),
+                     item_at(sid, 2, M.MAV_CMD_NAV_LAND, n, e, 0.0)]
+            assert gcs[i].upload(items, M.MAV_MISSION_TYPE_MISSION)[0].type == M.MAV_MISSION_ACCEPTED
+            gcs[i].mav.command_long_send(sid, 1, M.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)
+            ack = gcs[i].recv({"COMMAND_ACK"}, predicate=lambda m: m.command == M.MAV_CMD_MISSION_START)
+            assert ack.result == M.MAV_RESULT_ACCEPTED, gcs[i].texts
+        for i, (n, e) in lands.items():
+            done = gcs[i].recv({"MISSION_ITEM_REACHED"}, wall_s=60.0, predicate=lambda m: m.seq == 2)
+            assert done is not None, gcs[i].texts
+            pos = gcs[i].recv({"LOCAL_POSITION_NED"}, predicate=lambda m: abs(m.vz) < 0.05 and m.z > -0.05)
+            assert pos is not None and math.hypot(pos.x - n, pos.y - e) < 1.0
+        idle = gcs[652].recv({"HEARTBEAT"})
+        assert not idle.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        assert gcs[652].recv({"MISSION_CURRENT"}, wall_s=2.0) is None          # no mission, none sent
+    finally:
+        for g in gcs.values():
+            g.close()
+    assert swarm.process.poll() is None

@@ -355,7 +355,8 @@ class MissionExecutor:
                 return MissionAction.NONE
             return self._go_to(self._seq, now, est, pv, landed)
         if phase is MissionPhase.TAKEOFF:
-            if -est.z >= self._takeoff_alt_m - _TAKEOFF_ALT_TOL_M and abs(z_ref + self._takeoff_alt_m) < _TAKEOFF_REF_TOL_M:
+            climbed = -est.z >= self._takeoff_alt_m - _TAKEOFF_ALT_TOL_M
+            if climbed and abs(z_ref + self._takeoff_alt_m) < _TAKEOFF_REF_TOL_M:
                 if self._inserted_takeoff:
                     self._inserted_takeoff = False
                     return self._go_to(self._seq, now, est, pv, landed=False)
@@ -466,7 +467,7 @@ class MissionExecutor:
                 self.phase = MissionPhase.DONE
                 return MissionAction.RTL
             if cmd == Cmd.NAV_DELAY:
-                self._target = _Target(est.x, est.y, est.z) if self._target is None else self._target
+                self._target = _Target(est.x, est.y, est.z)          # where it is
                 self.phase = MissionPhase.HOLD
                 delay = item.params[0]
                 self._until_s = now + (delay if math.isfinite(delay) and delay > 0.0 else 0.0)
@@ -476,8 +477,7 @@ class MissionExecutor:
                 if relative:
                     angle = est.yaw + (-angle if direction == -1.0 else angle)
                 self._yaw_rad = wrap_pi(angle)
-                if self._target is None:
-                    self._target = _Target(est.x, est.y, est.z)
+                self._target = _Target(est.x, est.y, est.z)          # turning where it is
                 self.phase = MissionPhase.YAW
                 return MissionAction.NONE
             # a position item

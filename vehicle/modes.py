@@ -230,14 +230,12 @@ class FlightModes:
 
     def _start_mission(self, command: StartMission, now: float, est: Estimate, pv: ParamValues) -> CommandResult:
         """PX4's commander: MISSION_START switches to AUTO.MISSION and arms."""
-        if not self.armed and self.mode in (FlightMode.LAND, FlightMode.RTL) and not self.landed:
-            return CommandResult(Result.TEMPORARILY_REJECTED, "Mission start denied")
+        if not self.armed and not self.landed:
+            return CommandResult(Result.TEMPORARILY_REJECTED, "Mission start denied: not landed")
         reason = self.mission.start(now, est, pv, self.landed, command.first_seq, command.last_seq)
         if reason:
             return CommandResult(Result.DENIED, reason)
         if not self.armed:
-            if not self.landed:
-                return CommandResult(Result.TEMPORARILY_REJECTED, "Mission start denied: not landed")
             self._arm(now, est)
         self._enter(FlightMode.MISSION, now, est)
         return CommandResult(Result.ACCEPTED)
