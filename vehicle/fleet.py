@@ -188,7 +188,7 @@ class Fleet(SteppedTime):
         if woke.any():
             self._decide(np.flatnonzero(woke), now, est, np.broadcast_to(remaining, (self.n,)))
         ref, self._z_ref, self._yaw_ref = shape_reference(guidance, self._z_ref, self._yaw_ref, est.z, est.yaw,
-                                                          self.control_dt_s, ARRAY)
+                                                          self.control_dt_s, ARRAY, est.x, est.y)
         armed = self.armed
         self.flying = flying = armed & guidance.flying
         out = control_step(est, ref, Gains(**self._gains), self.constants, True, ARRAY)

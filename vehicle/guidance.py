@@ -41,6 +41,8 @@ class YawLaw(enum.IntEnum):
     HOLD = 0        # keep the yaw reference
     SLEW = 1        # towards yaw_target_rad at up to yaw_rate_radps
     RATE = 2        # turn at yaw_rate_radps, never more than YAW_REF_LEAD_MAX_RAD ahead
+    FACE_CENTRE = 3  # as SLEW, the target the orbit centre's bearing from the vehicle, each step
+    TANGENT = 4      # as SLEW, the target along the orbit's direction of travel, each step
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,6 +74,12 @@ class Guidance:
     p_radps: float = math.nan
     q_radps: float = math.nan
     r_radps: float = math.nan
+    # an orbit (DO_ORBIT) around a centre; radius 0: none. Speed signed, + clockwise from above.
+    orbit_radius_m: float = 0.0
+    orbit_speed_mps: float = 0.0
+    orbit_centre_n_m: float = 0.0
+    orbit_centre_e_m: float = 0.0
+    orbit_approach_mps: float = 0.0      # the most the radial correction may ask
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,8 +101,23 @@ def on_ground(z_d_m, vz_d_mps, ns=SCALAR):
     return (z_d_m >= -GROUND_TOL_M) & (abs(vz_d_mps) < LANDED_SPEED_MPS)
 
 
-def shape_reference(g: Guidance, z_ref, yaw_ref, z_d_m, yaw_rad, dt_s: float, ns=SCALAR):
-    """One control step of reference shaping: (Reference, new z_ref, new yaw_ref)."""
+def orbit_velocity(g: Guidance, x_n_m, y_e_m, ns=SCALAR):
+    """PX4's FlightTaskOrbit circle law: the tangential speed plus (radius - distance)
+    towards the circle (clipped to orbit_approach_mps), and the unit vector from the
+    centre to the vehicle: (vel_n, vel_e, u_n, u_e)."""
+    c2p_n, c2p_e = x_n_m - g.orbit_centre_n_m, y_e_m - g.orbit_centre_e_m
+    dist = ns.hypot(c2p_n, c2p_e)
+    away = dist > 1e-6
+    safe = ns.where(away, dist, 1.0)
+    u_n, u_e = ns.where(away, c2p_n / safe, 1.0), ns.where(away, c2p_e / safe, 0.0)
+    radial = ns.clip(g.orbit_radius_m - dist, -g.orbit_approach_mps, g.orbit_approach_mps)
+    v = g.orbit_speed_mps
+    return -u_e * v + radial * u_n, u_n * v + radial * u_e, u_n, u_e
+
+
+def shape_reference(g: Guidance, z_ref, yaw_ref, z_d_m, yaw_rad, dt_s: float, ns=SCALAR, x_n_m=0.0, y_e_m=0.0):
+    """One control step of reference shaping: (Reference, new z_ref, new yaw_ref).
+    ``x_n_m``, ``y_e_m``: where the vehicle is (an orbit's law needs it)."""
     # altitude
     ramp_rate = ns.clip(g.z_gain * (g.z_target_m - z_ref), -g.z_up_mps, g.z_down_mps)
     z_ramp = z_ref + ramp_rate * dt_s
@@ -105,18 +128,27 @@ def shape_reference(g: Guidance, z_ref, yaw_ref, z_d_m, yaw_rad, dt_s: float, ns
     z_new = ns.where(ramp, z_ramp, ns.where(g.z_law == ZLaw.DESCEND, z_descend, z_velocity))
     z_new = ns.where(g.flying, z_new, z_d_m)
     vz_ref = ns.where(ramp, ramp_rate + g.vz_ff_mps, g.vz_mps)
+    # an orbit: velocity around the centre, position free; yaw targets that follow the vehicle
+    orbit = g.orbit_radius_m > 0.0
+    o_vn, o_ve, u_n, u_e = orbit_velocity(g, x_n_m, y_e_m, ns)
+    vel_n, vel_e = ns.where(orbit, o_vn, g.vel_n_mps), ns.where(orbit, o_ve, g.vel_e_mps)
+    pos_n, pos_e = ns.where(orbit, math.nan, g.pos_n_m), ns.where(orbit, math.nan, g.pos_e_m)
+    cw = ns.where(g.orbit_speed_mps < 0.0, -1.0, 1.0)
+    face, tangent = g.yaw_law == YawLaw.FACE_CENTRE, g.yaw_law == YawLaw.TANGENT
+    yaw_target = ns.where(face, ns.atan2(-u_e, -u_n), ns.where(tangent, ns.atan2(cw * u_n, -cw * u_e),
+                                                                g.yaw_target_rad))
     # yaw
     step_max = g.yaw_rate_radps * dt_s
-    slew_step = ns.clip(wrap_pi(g.yaw_target_rad - yaw_ref), -abs(step_max), abs(step_max))
+    slew_step = ns.clip(wrap_pi(yaw_target - yaw_ref), -abs(step_max), abs(step_max))
     yaw_slew = wrap_pi(yaw_ref + slew_step)
     lead = ns.clip(wrap_pi(yaw_ref + step_max - yaw_rad), -YAW_REF_LEAD_MAX_RAD, YAW_REF_LEAD_MAX_RAD)
     yaw_turn = wrap_pi(yaw_rad + lead)
-    slew = g.yaw_law == YawLaw.SLEW
+    slew = (g.yaw_law == YawLaw.SLEW) | face | tangent
     turn = g.yaw_law == YawLaw.RATE
     yaw_new = ns.where(slew, yaw_slew, ns.where(turn, yaw_turn, yaw_ref))
     yaw_rate_ref = ns.where(slew, slew_step / dt_s, ns.where(turn, g.yaw_rate_radps, 0.0))
-    ref = Reference(z_ref=z_new, vz_ref=vz_ref, vel_n=g.vel_n_mps, vel_e=g.vel_e_mps, pos_n=g.pos_n_m,
-                    pos_e=g.pos_e_m, yaw_ref=yaw_new, yaw_rate_ref=yaw_rate_ref, speed_max=g.speed_max_mps,
+    ref = Reference(z_ref=z_new, vz_ref=vz_ref, vel_n=vel_n, vel_e=vel_e, pos_n=pos_n,
+                    pos_e=pos_e, yaw_ref=yaw_new, yaw_rate_ref=yaw_rate_ref, speed_max=g.speed_max_mps,
                     roll_ref=g.roll_rad, pitch_ref=g.pitch_rad, thrust_fraction=g.thrust_fraction,
                     p_ref=g.p_radps, q_ref=g.q_radps, r_ref=g.r_radps)
     return ref, z_new, yaw_new

@@ -26,6 +26,7 @@ class FlightMode(enum.Enum):
     HOLD = (4, 3)        # AUTO.LOITER ("Hold" in QGroundControl)
     RTL = (4, 5)         # AUTO.RTL
     LAND = (4, 6)        # AUTO.LAND
+    ORBIT = (3, 1)       # POSCTL sub mode POSCTL_ORBIT: PX4's nav state ORBIT (DO_ORBIT)
 
     @property
     def px4_custom_mode(self) -> int:
@@ -238,8 +239,57 @@ class SetpointCommand:
     setpoint: Setpoint | AttitudeSetpoint
 
 
+@dataclass(frozen=True, slots=True)
+class OrbitCommand:
+    """DO_ORBIT, as PX4's FlightTaskOrbit reads it; None keeps the current value.
+
+    ``radius_m``: its sign is the direction (positive clockwise seen from above).
+    ``speed_mps``: tangential speed (its sign is ignored; the radius gives the
+    direction). ``yaw_behaviour``: MAVLink's ORBIT_YAW_BEHAVIOUR. Centre in local
+    NED metres from the origin; ``down_m`` the altitude to orbit at (NED z)."""
+
+    radius_m: float | None = None
+    speed_mps: float | None = None
+    yaw_behaviour: int | None = None
+    centre_n_m: float | None = None
+    centre_e_m: float | None = None
+    down_m: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SetHome:
+    """DO_SET_HOME: home at this local NED point (None: where the vehicle is now).
+    RTL returns to home; GF_MAX_HOR_DIST/GF_MAX_VER_DIST count from it."""
+
+    position_ned_m: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class UseGeofence:
+    """The fence to enforce (a vehicle.geofence.Geofence, in local NED), from the FENCE plan."""
+
+    fence: object
+
+
+@dataclass(frozen=True, slots=True)
+class UseRallyPoints:
+    """The rally points RTL may choose (vehicle.rally.RallyPoint, local NED), from the RALLY plan."""
+
+    points: tuple = ()
+
+
 Command = (Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand | ManualControl
-           | Reposition | ChangeSpeed)
+           | Reposition | ChangeSpeed | OrbitCommand | SetHome | UseGeofence | UseRallyPoints)
+
+
+@dataclass(frozen=True, slots=True)
+class OrbitStatus:
+    """What ORBIT_EXECUTION_STATUS reports: signed radius, centre and altitude (local NED)."""
+
+    radius_m: float
+    centre_n_m: float
+    centre_e_m: float
+    down_m: float
 
 
 # ---- what comes out ----------------------------------------------------------
@@ -288,6 +338,8 @@ class Snapshot:
     battery: Battery
     setpoint: Setpoint | AttitudeSetpoint | None   # the active OFFBOARD setpoint, if any
     counters: Counters = field(default_factory=Counters)
+    home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)   # DO_SET_HOME moves it from the origin
+    orbit: OrbitStatus | None = None               # while in ORBIT
 
     @property
     def time_boot_ms(self) -> int:

@@ -25,6 +25,7 @@ import math
 from collections.abc import Callable
 
 from vehicle.control import Estimate, Reference
+from vehicle.geofence import CHECK_PERIOD_S, FenceLimits, FenceMonitor, GeofenceAction
 from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, on_ground, shape_reference, wake
 from vehicle.interface import (
     Arm,
@@ -46,8 +47,15 @@ from vehicle.interface import (
     SetpointCommand,
     Severity,
     Takeoff,
+    OrbitCommand,
+    OrbitStatus,
+    SetHome,
+    UseGeofence,
+    UseRallyPoints,
 )
+from vehicle.orbit import Orbit, apply_orbit, orbit_guidance
 from vehicle.params import ParameterStore, ParamValues
+from vehicle.rally import RallyPoint, RtlDestination, RtlDestinationKind, rtl_destination
 from vehicle.setpoints import (
     NedAttitude,
     NedSetpoint,
@@ -128,6 +136,12 @@ class FlightModes:
         self._takeoff_alt_m = 0.0
         self._rtl_phase = RtlPhase.CLIMB
         self._rtl_z = 0.0
+        self._rtl_dest = RtlDestination(RtlDestinationKind.HOME, 0.0, 0.0)
+        self.home_ned_m = (0.0, 0.0, 0.0)             # DO_SET_HOME moves home from the origin
+        self.fence = FenceMonitor()
+        self._fence_pv: ParamValues | None = None
+        self.rally_points: tuple[RallyPoint, ...] = ()
+        self.orbit: Orbit | None = None
         self._initialized = False
         params.subscribe(lambda name: self._mark_dirty())
 
@@ -146,6 +160,11 @@ class FlightModes:
             return self._accept_sticks(command, now)
         if isinstance(command, Reposition):
             result = self._reposition(command, now, est)
+            if not result.accepted:
+                self.commands_rejected += 1
+            return result
+        if isinstance(command, (OrbitCommand, SetHome, UseGeofence, UseRallyPoints)):
+            result = self._place_command(command, now, est)
             if not result.accepted:
                 self.commands_rejected += 1
             return result
@@ -326,7 +345,8 @@ class FlightModes:
         if mode is FlightMode.RTL:
             # PX4: return at RTL_RETURN_ALT, or higher if already higher
             self._rtl_phase = RtlPhase.CLIMB
-            self._rtl_z = min(-self.params.values()["RTL_RETURN_ALT"], est.z)
+            self._rtl_z = min(self.home_ned_m[2] - self.params.values()["RTL_RETURN_ALT"], est.z)
+            self._choose_rtl_destination(est)
             self._set_yaw_ref(est.yaw)
             if self.landed:
                 self._set_z_ref(est.z)
@@ -357,7 +377,8 @@ class FlightModes:
         if self.dirty or wake(self.watch, self.guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
                               self.z_ref, battery_remaining):
             self.decide(now, est, self.z_ref, self.yaw_ref, battery_remaining)
-        ref, self.z_ref, self.yaw_ref = shape_reference(self.guidance, self.z_ref, self.yaw_ref, est.z, est.yaw, dt)
+        ref, self.z_ref, self.yaw_ref = shape_reference(self.guidance, self.z_ref, self.yaw_ref, est.z, est.yaw, dt,
+                                                        x_n_m=est.x, y_e_m=est.y)
         return ref if self.armed and self.guidance.flying else None
 
     def decide(self, now: float, est: Estimate, z_ref: float, yaw_ref: float, battery_remaining: float = 1.0) -> None:
@@ -377,6 +398,7 @@ class FlightModes:
         if self.mode in STICK_MODES and not self._sticks_ok(now, pv):
             self._stick_loss(now, est, pv)
         self._battery_failsafe(now, est, pv, battery_remaining)
+        self._geofence_check(now, est, pv)
         if self.mode is FlightMode.OFFBOARD and now - self._setpoint_time_s > pv["COM_OF_LOSS_T"]:
             self._enter(FlightMode.HOLD, now, est)
             self.notify(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
@@ -432,12 +454,14 @@ class FlightModes:
         elif self.mode is FlightMode.RTL and not self.landed:
             if self._rtl_phase is RtlPhase.CLIMB and est.z <= self._rtl_z + _RTL_CLIMB_TOL_M:
                 self._rtl_phase = RtlPhase.RETURN
-                self.notify(now, Severity.INFO, "RTL: returning home")
-            if self._rtl_phase is RtlPhase.RETURN and math.hypot(est.x, est.y) < _RTL_HOME_RADIUS_M \
-                    and math.hypot(est.vx, est.vy) < _RTL_HOME_SPEED_MPS:
+                self.notify(now, Severity.INFO, "RTL: returning home" if self._rtl_dest.kind is RtlDestinationKind.HOME
+                            else "RTL: returning to rally point")
+            dest = self._rtl_dest
+            if self._rtl_phase is RtlPhase.RETURN and math.hypot(est.x - dest.north_m, est.y - dest.east_m) \
+                    < _RTL_HOME_RADIUS_M and math.hypot(est.vx, est.vy) < _RTL_HOME_SPEED_MPS:
                 self._rtl_phase = RtlPhase.LAND
-                self._hold_n, self._hold_e = 0.0, 0.0
-                self.notify(now, Severity.INFO, "RTL: landing at home")
+                self._hold_n, self._hold_e = dest.north_m, dest.east_m
+                self.notify(now, Severity.INFO, f"RTL: landing at {dest.kind.value}")
 
     def _landed_state(self) -> LandedState:
         if self.landed:
@@ -450,7 +474,7 @@ class FlightModes:
 
     def _watch(self, pv: ParamValues, est: Estimate) -> Watch:
         """What calls for the next decision, given the state just decided."""
-        timers = [math.inf]
+        timers = [math.inf, self.fence.next_check_s]
         if self.mode is FlightMode.OFFBOARD:
             timers.append(self._setpoint_time_s + pv["COM_OF_LOSS_T"])
         if self.mode in STICK_MODES:
@@ -487,6 +511,8 @@ class FlightModes:
             return Guidance(flying=False)                # idle on the ground (sticks: until throttle up)
         if mode is FlightMode.HOLD:
             return Guidance(True, ZLaw.RAMP, self._hold_z, up, dn, kz, **hold)
+        if mode is FlightMode.ORBIT and self.orbit is not None:
+            return orbit_guidance(self.orbit, pv)
         if mode in STICK_MODES:
             return self._stick_guidance(est, pv)
         land = Guidance(True, ZLaw.DESCEND, vz_mps=pv["MPC_LAND_SPEED"], **hold)
@@ -496,8 +522,8 @@ class FlightModes:
             if self._rtl_phase is RtlPhase.CLIMB:
                 return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, **hold)
             if self._rtl_phase is RtlPhase.RETURN:
-                return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, pos_n_m=0.0, pos_e_m=0.0,
-                                speed_max_mps=cruise)
+                return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, pos_n_m=self._rtl_dest.north_m,
+                                pos_e_m=self._rtl_dest.east_m, speed_max_mps=cruise)
             return land
         return self._offboard(est, pv)
 
@@ -650,3 +676,73 @@ class FlightModes:
                 self._enter(FlightMode.LAND, now, est)
             else:
                 self.notify(now, Severity.EMERGENCY, "Emergency battery level! Land now")
+
+    # -- where things are: home, the geofence, rally points, DO_ORBIT --
+
+    def _place_command(self, command: Command, now: float, est: Estimate) -> CommandResult:
+        if isinstance(command, UseGeofence):
+            self.fence.set_fence(command.fence, now)
+            return CommandResult(Result.ACCEPTED)
+        if isinstance(command, UseRallyPoints):
+            self.rally_points = tuple(command.points)
+            return CommandResult(Result.ACCEPTED)
+        if isinstance(command, SetHome):
+            home = (est.x, est.y, est.z) if command.position_ned_m is None else command.position_ned_m
+            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in home):
+                return CommandResult(Result.DENIED, "Set home rejected: position must be finite")
+            self.home_ned_m = tuple(float(v) for v in home)
+            self.fence.next_check_s = now                 # the limits count from the new home
+            return CommandResult(Result.ACCEPTED)
+        return self._orbit_command(command, now, est)
+
+    def _orbit_command(self, command: OrbitCommand, now: float, est: Estimate) -> CommandResult:
+        """PX4's commander switches to nav state ORBIT; FlightTaskOrbit takes the parameters."""
+        if not self.armed or self.landed:
+            return CommandResult(Result.TEMPORARILY_REJECTED, "Orbit rejected: not flying")
+        current = self.orbit if self.mode is FlightMode.ORBIT else None
+        orbit = apply_orbit(command, current, est.x, est.y, est.z, est.yaw, self.params.values())
+        if isinstance(orbit, str):
+            return CommandResult(Result.DENIED, orbit)
+        self.orbit = orbit
+        self._enter(FlightMode.ORBIT, now, est)
+        return CommandResult(Result.ACCEPTED)
+
+    @property
+    def orbit_status(self) -> OrbitStatus | None:
+        return self.orbit.status if self.mode is FlightMode.ORBIT and self.orbit is not None else None
+
+    def _choose_rtl_destination(self, est: Estimate) -> None:
+        home_n, home_e, _ = self.home_ned_m
+        self._rtl_dest = rtl_destination(est.x, est.y, home_n, home_e, self.rally_points,
+                                         int(self.params.values()["RTL_TYPE"]))
+
+    def _geofence_check(self, now: float, est: Estimate, pv: ParamValues) -> None:
+        """PX4's geofence check while armed and GF_ACTION is not 0, at most every
+        CHECK_PERIOD_S (vehicle.geofence.FenceMonitor says when next); a breach acts
+        once, when it begins, as PX4's failsafe (fromGfActParam) does."""
+        action = GeofenceAction(int(pv["GF_ACTION"]))
+        if not self.armed or action is GeofenceAction.NONE:
+            self.fence.next_check_s = math.inf
+            self.fence.breached = ()
+            self._fence_pv = None                          # check at once when armed again
+            return
+        if now < self.fence.next_check_s and pv is self._fence_pv:
+            return
+        self._fence_pv = pv
+        limits = FenceLimits(pv["GF_MAX_HOR_DIST"], pv["GF_MAX_VER_DIST"])
+        began = self.fence.check(now, est.x, est.y, est.z, limits, self.home_ned_m,
+                                 pv["MPC_XY_VEL_MAX"], max(pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"]))
+        if self.landed:
+            self.fence.next_check_s = max(self.fence.next_check_s, now + CHECK_PERIOD_S)
+        for breach in began:
+            self.notify(now, Severity.CRITICAL, breach.value)
+        if not began or self.landed or action is GeofenceAction.WARNING:
+            return
+        if action is GeofenceAction.TERMINATE:
+            self.notify(now, Severity.EMERGENCY, "Failsafe activated: flight termination")
+            self._disarm(now, "Flight termination: motors off")
+            return
+        target = {GeofenceAction.HOLD: FlightMode.HOLD, GeofenceAction.RETURN: FlightMode.RTL,
+                  GeofenceAction.LAND: FlightMode.LAND}[action]
+        self.notify(now, Severity.WARNING, f"Failsafe activated: switching to {target.name}")
+        self._enter(target, now, est)              # HOLD again stops a reposition where the vehicle is

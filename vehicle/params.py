@@ -83,6 +83,12 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("MPC_HOLD_DZ", 0.1, 0.0, 1.0, "", "stick deadzone: inside it a stick is centred"),
     ParamDef("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "disarm this long after landing (-1: never)"),
     ParamDef("COM_DISARM_PRFLT", 10.0, -1.0, 60.0, "s", "disarm if armed on the ground without takeoff (-1: never)"),
+    # -- geofence, rally points and orbit (PX4's names, defaults and units) --
+    ParamDef("GF_ACTION", 2.0, 0.0, 5.0, "", "geofence breach: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land", integer=True),
+    ParamDef("GF_MAX_HOR_DIST", 0.0, 0.0, 10000.0, "m", "largest horizontal distance from home (0: no limit)"),
+    ParamDef("GF_MAX_VER_DIST", 0.0, 0.0, 10000.0, "m", "highest altitude above home (0: no limit)"),
+    ParamDef("RTL_TYPE", 0.0, 0.0, 1.0, "", "RTL destination: 0 closest of home and rally points, 1 closest rally point (home if none)", integer=True),
+    ParamDef("MC_ORBIT_RAD_MAX", 1000.0, 1.0, 10000.0, "m", "largest DO_ORBIT radius"),
 )
 
 _BY_NAME = {p.name: p for p in PARAMS}

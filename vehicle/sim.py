@@ -244,4 +244,6 @@ def build_snapshot(time_s: float, state, acceleration_ned_mps2, voltages_v, af: 
         battery=battery,
         setpoint=modes.active_setpoint if modes.mode is FlightMode.OFFBOARD else None,
         counters=Counters(modes.commands_rejected, modes.setpoints_rejected, steps, control_steps),
+        home_ned_m=modes.home_ned_m,
+        orbit=modes.orbit_status,
     )

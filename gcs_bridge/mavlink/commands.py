@@ -23,6 +23,8 @@ MAVLink fixes by convention are interpreted here:
   commander; TEMPORARILY_REJECTED while armed, as PX4. Read applies the file
   at once (FAILED with the reason if it cannot be used; nothing changes then);
   write is ACCEPTED and done off the loop, as PX4 does it on its worker thread.
+* 519 REQUEST_PROTOCOL_VERSION and REQUEST_MESSAGE 300: PROTOCOL_VERSION as PX4
+  sends it (gcs_bridge.mavlink.protocol_version).
 * 512 REQUEST_MESSAGE, 520 REQUEST_AUTOPILOT_CAPABILITIES, 511
   SET_MESSAGE_INTERVAL, 510 GET_MESSAGE_INTERVAL: answered from the link's
   stream table and the telemetry encoders.
@@ -37,6 +39,7 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs_bridge.mavlink.protocol_version import MAVLINK_MSG_ID_PROTOCOL_VERSION, protocol_version
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI, addressed_to_us
 from gcs_bridge.mavlink.telemetry import ENCODERS, NAME_BY_MSGID, StreamScheduler, TelemetryContext
 from vehicle.interface import (
@@ -154,6 +157,7 @@ class CommandService:
             mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_message_interval,
             mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_message_interval,
             mavlink2.MAV_CMD_PREFLIGHT_STORAGE: self._preflight_storage,
+            mavlink2.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._request_protocol_version,
         }
 
     def register(self, command: int, handler: Callable[[CommandArgs, float, Hashable, LinkStreams],
@@ -325,6 +329,8 @@ class CommandService:
             return [], CommandResult(Result.DENIED, "param1 is not a message id")
         if msgid == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return [Outgoing(self.autopilot_version(), sender)], CommandResult(Result.ACCEPTED)
+        if msgid == MAVLINK_MSG_ID_PROTOCOL_VERSION:
+            return [Outgoing(protocol_version(), sender)], CommandResult(Result.ACCEPTED)
         name = NAME_BY_MSGID.get(msgid)
         if name is None or name not in ENCODERS:
             return [], CommandResult(Result.UNSUPPORTED)
@@ -334,6 +340,10 @@ class CommandService:
         if args.p(1) != 1.0:
             return [], CommandResult(Result.ACCEPTED)   # param1 0: "do not send", nothing to do
         return [Outgoing(self.autopilot_version(), sender)], CommandResult(Result.ACCEPTED)
+
+    def _request_protocol_version(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
+        """519 (deprecated for REQUEST_MESSAGE 300): PROTOCOL_VERSION, then ACCEPTED, as PX4."""
+        return [Outgoing(protocol_version(), sender)], CommandResult(Result.ACCEPTED)
 
     def _set_message_interval(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
         msgid = _int_param(args.p(1))

@@ -227,12 +227,15 @@ def gps_raw_int(snap, ctx, ns) -> tuple:
 
 
 def home_position(snap, ctx, ns) -> tuple:
-    """Home is the local NED origin, on the ground."""
+    """Home: the local NED origin on the ground, until DO_SET_HOME moves it
+    (snap.home_ned_m; the origin, ctx's home, stays where it was, as PX4's does)."""
+    x, y, z = snap.home_ned_m
+    lat, lon = reproject(ctx.map_ref, x, y, ns)
     return (
-        e7(ctx.home_lat_deg, ns),                                     # latitude
-        e7(ctx.home_lon_deg, ns),                                     # longitude
-        ns.clamp_int(ctx.home_alt_m * 1000.0, INT32_MIN, INT32_MAX),  # altitude
-        0.0, 0.0, 0.0,                                                # x, y, z
+        e7(lat, ns),                                                  # latitude
+        e7(lon, ns),                                                  # longitude
+        altitude_amsl_mm(ctx, z, ns),                                 # altitude
+        x, y, z,                                                      # x, y, z
         (1.0, 0.0, 0.0, 0.0),                                         # q
         0.0, 0.0, 0.0,                                                # approach_x, _y, _z
         snap.time_usec,

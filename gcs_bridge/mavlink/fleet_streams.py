@@ -155,6 +155,12 @@ class FleetColumns:
                            np.fromiter((_FLAGS[m.mode] for m in self._modes), np.int64, n))
 
     @cached_property
+    def home_ned_m(self) -> tuple:
+        """Each vehicle's home (FlightModes.home_ned_m), one array per axis."""
+        homes = np.array([m.home_ned_m for m in self._modes], dtype=float).reshape(-1, 3)
+        return homes[:, 0], homes[:, 1], homes[:, 2]
+
+    @cached_property
     def landed_state(self) -> np.ndarray:
         return np.fromiter((int(m.landed_state) for m in self._modes), np.int64, len(self._modes))
 

@@ -58,6 +58,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, addressed_to_us
 from gcs_bridge.mavlink.telemetry import TelemetryContext
 from vehicle.interface import CommandResult, Result, Severity
+from vehicle.geofence import FenceError, fence_from_items
 from vehicle.plan import MAX_ITEMS, AltitudeReference, GeoPoint, Plan, PlanItem, PlanKind, PlanStore
 
 M = mavlink2
@@ -379,6 +380,13 @@ class MissionService:
         if t.seq < t.count:
             return [self._request(t, wall)]
         self._transfer = None
+        if kind == PlanKind.FENCE:                  # the areas as a whole: vertex counts that add up
+            try:
+                fence_from_items(t.items, lambda lat, lon: (0.0, 0.0))
+            except FenceError as exc:
+                self.counters.rejected += 1
+                return [self._ack(partner, M.MAV_MISSION_INVALID_PARAM1, int(kind))] + self._say(
+                    f"Fence rejected: {exc}", Severity.WARNING)
         self.plans.replace(Plan(kind, tuple(t.items), t.current_seq))
         self._last_upload = (partner, t.count, kind)
         self.counters.uploads += 1

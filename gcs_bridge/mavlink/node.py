@@ -27,11 +27,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
-from gcs_bridge.mavlink.flyview import FlyViewCommands
+from gcs_bridge.mavlink.flyview import FlyViewCommands, OrbitStatusStream
 from gcs_bridge.mavlink.manual import ManualControlService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.params import ParamService
+from gcs_bridge.mavlink.plan_geometry import PlanGeometry
 from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, SharedSchedule, StreamScheduler, TelemetryContext
 from vehicle.interface import Event, Snapshot
 
@@ -145,8 +146,11 @@ class MavlinkNode:
         self.params = ParamService(vehicle, ctx, self.texts, burst=param_burst, period_s=param_period_s)
         self.offboard = OffboardService(vehicle, ctx, self.texts)
         self.manual = ManualControlService(vehicle, ctx, self.texts)
-        self.flyview = FlyViewCommands(self.commands, ctx)
+        self.flyview = FlyViewCommands(self.commands, ctx, vehicle)
+        self.orbit_status = OrbitStatusStream(ctx)
         self.mission = MissionService(ctx, self.texts, getattr(vehicle, "plans", None))   # the vehicle's own plans
+        self.plan_geometry = PlanGeometry(vehicle, ctx, getattr(vehicle, "plans", None), self.texts)
+        self.plan_geometry.sync()              # plans the vehicle already holds
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
         self.ftp = FtpService(ctx)
@@ -187,6 +191,7 @@ class MavlinkNode:
             out = self.params.handle(msg, now_s, peer)
         elif kind in _MISSION_TYPES:
             out = self.mission.handle(msg, now_s, peer)
+            out += self.plan_geometry.sync()   # a fence or rally plan the vehicle must use now
         elif kind == "FILE_TRANSFER_PROTOCOL":
             out = self.ftp.handle(msg, now_s, peer)
         elif kind == "TIMESYNC":
@@ -209,7 +214,8 @@ class MavlinkNode:
         """The next instant this node's on_timer has work (streams on a shared
         schedule are not this node's to send)."""
         times = [link.streams.deadline() for link in self.links.values() if link.shared is None]
-        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline()]
+        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline(),
+                  self.orbit_status.deadline()]
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
@@ -230,6 +236,7 @@ class MavlinkNode:
         out.extend(self.offboard.on_timer(now_s))
         out.extend(self.manual.on_timer(now_s))
         out.extend(self.mission.on_timer(now_s))
+        out.extend(self.orbit_status.on_timer(now_s, snapshot))
         self.counters.sent += len(out)
         return out
 
