@@ -147,3 +147,41 @@ def test_protocol_version_frames_as_mavgen_would():
     assert protocol_version().pack(mav) == frame
     got = decode_protocol_version(frame[10:10 + frame[1]])
     assert (got.version, got.min_version, got.max_version) == (200, 100, 200)
+
+
+def test_a_swarm_vehicle_orbits_breaches_and_returns_as_its_solo_twin():
+    """Orbit, fence and rally are per-vehicle decisions over the shared shaper: vehicle k
+    of a fleet follows a solo vehicle given the same commands, to the same numbers."""
+    from test_fleet import _assert_same_snapshot
+
+    from vehicle.fleet import Fleet
+    from vehicle.geofence import FenceCircle, Geofence
+    from vehicle.interface import UseGeofence, UseRallyPoints
+    from vehicle.params import ParameterStore
+    from vehicle.rally import RallyPoint
+
+    params = {"GF_ACTION": 3.0, "RTL_RETURN_ALT": 7.0}
+    fleet = Fleet(2, seeds=[0, 1], params=[ParameterStore(params), ParameterStore(params)])
+    solo = Vehicle(seed=1, params=ParameterStore(params))
+    script = {
+        100: [Arm()], 200: [Takeoff(altitude_m=6.0)],
+        300: [UseGeofence(Geofence((), (FenceCircle(True, 0.0, 0.0, 25.0),))),
+              UseRallyPoints((RallyPoint(15.0, 0.0),))],
+        9_000: [OrbitCommand(radius_m=-10.0, speed_mps=3.0, centre_n_m=18.0, centre_e_m=0.0,
+                             yaw_behaviour=OrbitYaw.FRONT_TANGENT)],
+    }
+    worst, modes = 0.0, set()
+    for step in range(60_000):
+        for cmd in script.get(step, []):
+            assert fleet.vehicle(1).submit(cmd) == solo.submit(cmd)
+        fleet.step()
+        solo.step()
+        if step % 100 == 0:
+            a, b = fleet.vehicle(1).state()[:3], solo.plant.state[:3]
+            worst = max(worst, max(abs(x - y) for x, y in zip(a, b)))
+            modes.add(solo.snapshot().mode)
+        if step % 5000 == 2500:
+            _assert_same_snapshot(fleet.vehicle(1).snapshot(), solo.snapshot())
+    assert worst < 1e-9
+    assert {FlightMode.ORBIT, FlightMode.RTL} <= modes            # the orbit crossed the fence: RTL
+    assert fleet.vehicle(0).snapshot().mode is FlightMode.HOLD    # the other vehicle was not commanded
