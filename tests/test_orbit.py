@@ -185,3 +185,15 @@ def test_a_swarm_vehicle_orbits_breaches_and_returns_as_its_solo_twin():
     assert worst < 1e-9
     assert {FlightMode.ORBIT, FlightMode.RTL} <= modes            # the orbit crossed the fence: RTL
     assert fleet.vehicle(0).snapshot().mode is FlightMode.HOLD    # the other vehicle was not commanded
+
+
+def test_switching_to_orbit_by_mode_starts_px4s_default_orbit():
+    from vehicle.interface import SetMode
+
+    v = _airborne()
+    assert v.submit(SetMode(FlightMode.ORBIT)).accepted
+    v.run_for(0.1)
+    orbit = v.snapshot().orbit
+    assert v.snapshot().mode is FlightMode.ORBIT and orbit.radius_m == ORBIT_RADIUS_MIN_M
+    assert orbit.centre_n_m == pytest.approx(v.snapshot().position_ned_m[0] - 1.0, abs=0.05)
+    assert v.submit(OrbitCommand(radius_m=5.0, down_m=2.0)).result is Result.DENIED         # below home

@@ -12,6 +12,9 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
+from vehicle.geofence import Geofence
+from vehicle.rally import RallyPoint
+
 
 class FlightMode(enum.Enum):
     """Flight modes with PX4's custom-mode numbers: value = (main_mode, sub_mode).
@@ -266,16 +269,16 @@ class SetHome:
 
 @dataclass(frozen=True, slots=True)
 class UseGeofence:
-    """The fence to enforce (a vehicle.geofence.Geofence, in local NED), from the FENCE plan."""
+    """The fence to enforce (local NED), from the FENCE plan."""
 
-    fence: object
+    fence: Geofence
 
 
 @dataclass(frozen=True, slots=True)
 class UseRallyPoints:
-    """The rally points RTL may choose (vehicle.rally.RallyPoint, local NED), from the RALLY plan."""
+    """The rally points RTL may choose (local NED), from the RALLY plan."""
 
-    points: tuple = ()
+    points: tuple[RallyPoint, ...] = ()
 
 
 Command = (Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand | ManualControl

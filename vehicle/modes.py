@@ -163,6 +163,8 @@ class FlightModes:
             if not result.accepted:
                 self.commands_rejected += 1
             return result
+        if isinstance(command, SetMode) and command.mode is FlightMode.ORBIT:
+            command = OrbitCommand()                      # PX4: FlightTaskOrbit's defaults, or the orbit kept
         if isinstance(command, (OrbitCommand, SetHome, UseGeofence, UseRallyPoints)):
             result = self._place_command(command, now, est)
             if not result.accepted:

@@ -95,6 +95,8 @@ def apply_orbit(cmd: OrbitCommand, current: Orbit | None, north_m: float, east_m
     centre_n = current.centre_n_m if cmd.centre_n_m is None or cmd.centre_e_m is None else cmd.centre_n_m
     centre_e = current.centre_e_m if cmd.centre_n_m is None or cmd.centre_e_m is None else cmd.centre_e_m
     down = current.down_m if cmd.down_m is None else cmd.down_m
+    if down > 0.0:
+        return f"Orbit rejected: altitude {-down:g} m is below home"
     if -down > pv["MQ_ALT_MAX"]:
         return f"Orbit rejected: altitude {-down:g} m above MQ_ALT_MAX {pv['MQ_ALT_MAX']:g}"
     return replace(current, radius_m=radius, speed_mps=speed if clockwise else -speed, yaw=yaw,
