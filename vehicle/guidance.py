@@ -130,20 +130,24 @@ def shape_reference(g: Guidance, z_ref, yaw_ref, z_d_m, yaw_rad, dt_s: float, ns
     vz_ref = ns.where(ramp, ramp_rate + g.vz_ff_mps, g.vz_mps)
     # an orbit: velocity around the centre, position free; yaw targets that follow the vehicle
     orbit = g.orbit_radius_m > 0.0
-    o_vn, o_ve, u_n, u_e = orbit_velocity(g, x_n_m, y_e_m, ns)
-    vel_n, vel_e = ns.where(orbit, o_vn, g.vel_n_mps), ns.where(orbit, o_ve, g.vel_e_mps)
-    pos_n, pos_e = ns.where(orbit, math.nan, g.pos_n_m), ns.where(orbit, math.nan, g.pos_e_m)
-    cw = ns.where(g.orbit_speed_mps < 0.0, -1.0, 1.0)
-    face, tangent = g.yaw_law == YawLaw.FACE_CENTRE, g.yaw_law == YawLaw.TANGENT
-    yaw_target = ns.where(face, ns.atan2(-u_e, -u_n), ns.where(tangent, ns.atan2(cw * u_n, -cw * u_e),
-                                                                g.yaw_target_rad))
+    if orbit if isinstance(orbit, bool) else orbit.any():     # most steps of most swarms: nobody orbits
+        o_vn, o_ve, u_n, u_e = orbit_velocity(g, x_n_m, y_e_m, ns)
+        vel_n, vel_e = ns.where(orbit, o_vn, g.vel_n_mps), ns.where(orbit, o_ve, g.vel_e_mps)
+        pos_n, pos_e = ns.where(orbit, math.nan, g.pos_n_m), ns.where(orbit, math.nan, g.pos_e_m)
+        cw = ns.where(g.orbit_speed_mps < 0.0, -1.0, 1.0)
+        face, tangent = g.yaw_law == YawLaw.FACE_CENTRE, g.yaw_law == YawLaw.TANGENT
+        yaw_target = ns.where(face, ns.atan2(-u_e, -u_n), ns.where(tangent, ns.atan2(cw * u_n, -cw * u_e),
+                                                                    g.yaw_target_rad))
+        slew = (g.yaw_law == YawLaw.SLEW) | face | tangent
+    else:
+        vel_n, vel_e, pos_n, pos_e = g.vel_n_mps, g.vel_e_mps, g.pos_n_m, g.pos_e_m
+        yaw_target, slew = g.yaw_target_rad, g.yaw_law == YawLaw.SLEW
     # yaw
     step_max = g.yaw_rate_radps * dt_s
     slew_step = ns.clip(wrap_pi(yaw_target - yaw_ref), -abs(step_max), abs(step_max))
     yaw_slew = wrap_pi(yaw_ref + slew_step)
     lead = ns.clip(wrap_pi(yaw_ref + step_max - yaw_rad), -YAW_REF_LEAD_MAX_RAD, YAW_REF_LEAD_MAX_RAD)
     yaw_turn = wrap_pi(yaw_rad + lead)
-    slew = (g.yaw_law == YawLaw.SLEW) | face | tangent
     turn = g.yaw_law == YawLaw.RATE
     yaw_new = ns.where(slew, yaw_slew, ns.where(turn, yaw_turn, yaw_ref))
     yaw_rate_ref = ns.where(slew, slew_step / dt_s, ns.where(turn, g.yaw_rate_radps, 0.0))
