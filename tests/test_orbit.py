@@ -197,3 +197,11 @@ def test_switching_to_orbit_by_mode_starts_px4s_default_orbit():
     assert v.snapshot().mode is FlightMode.ORBIT and orbit.radius_m == ORBIT_RADIUS_MIN_M
     assert orbit.centre_n_m == pytest.approx(v.snapshot().position_ned_m[0] - 1.0, abs=0.05)
     assert v.submit(OrbitCommand(radius_m=5.0, down_m=2.0)).result is Result.DENIED         # below home
+
+
+def test_autopilot_version_claims_fence_and_rally():
+    """QGC hides the fence and rally editors unless AUTOPILOT_VERSION claims them."""
+    from gcs_bridge.mavlink.commands import CAPABILITIES
+
+    assert CAPABILITIES & mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    assert CAPABILITIES & mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
