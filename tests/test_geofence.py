@@ -200,3 +200,19 @@ def test_rtl_lands_at_the_nearer_rally_point():
     s = v.snapshot()
     assert "RTL: landing at rally point" in texts
     assert math.hypot(s.position_ned_m[0] - 40.0, s.position_ned_m[1]) < 0.6 and s.position_ned_m[2] > -0.1
+
+
+def test_areas_home_or_the_flying_vehicle_would_breach_are_discarded_as_px4_does():
+    v = Vehicle()
+    keep, away = FenceCircle(True, 0.0, 0.0, 50.0), FenceCircle(True, 200.0, 0.0, 20.0)
+    assert v.submit(UseGeofence(Geofence((), (keep, away)))).accepted
+    assert v.modes.fence.fence.circles == (keep,)
+    assert "Geofence invalid, doesn't contain Home position" in [e.text for e in v.drain_events()]
+    flying = _airborne()
+    flying.submit(Reposition(30.0, 0.0, None, speed_mps=5.0))
+    flying.run_for(10.0)
+    flying.drain_events()
+    home_only = FenceCircle(False, 30.0, 0.0, 5.0)       # excludes where the vehicle is, not home
+    flying.submit(UseGeofence(Geofence((), (keep, home_only))))
+    assert flying.modes.fence.fence.circles == (keep,)
+    assert "Geofence invalid, doesn't contain current vehicle position" in [e.text for e in flying.drain_events()]

@@ -150,6 +150,13 @@ def boundary_distance_m(fence: Geofence, north_m, east_m, ns=SCALAR):
     return d
 
 
+def areas_containing(fence: Geofence, north_m: float, east_m: float) -> Geofence:
+    """The areas a point satisfies (PX4's Geofence::_updateFence keeps only those that
+    home -- and, when flying with a GF_ACTION, the vehicle -- satisfy)."""
+    return Geofence(tuple(p for p in fence.polygons if inside_polygon(p, north_m, east_m) == p.inclusion),
+                    tuple(c for c in fence.circles if inside_circle(c, north_m, east_m) == c.inclusion))
+
+
 def home_inside_fence(fence: Geofence, home_n_m: float = 0.0, home_e_m: float = 0.0) -> bool:
     """Whether home satisfies the fence's areas (PX4's pre-arm "home inside the fence")."""
     return bool(inside_fence(fence, home_n_m, home_e_m))

@@ -25,7 +25,7 @@ import math
 from collections.abc import Callable
 
 from vehicle.control import Estimate, Reference
-from vehicle.geofence import CHECK_PERIOD_S, FenceLimits, FenceMonitor, GeofenceAction
+from vehicle.geofence import CHECK_PERIOD_S, FenceLimits, FenceMonitor, Geofence, GeofenceAction, areas_containing
 from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, on_ground, shape_reference, wake
 from vehicle.interface import (
     Arm,
@@ -683,7 +683,7 @@ class FlightModes:
 
     def _place_command(self, command: Command, now: float, est: Estimate) -> CommandResult:
         if isinstance(command, UseGeofence):
-            self.fence.set_fence(command.fence, now)
+            self.fence.set_fence(self._valid_areas(command.fence, now, est), now)
             return CommandResult(Result.ACCEPTED)
         if isinstance(command, UseRallyPoints):
             self.rally_points = tuple(command.points)
@@ -708,6 +708,19 @@ class FlightModes:
         self.orbit = orbit
         self._enter(FlightMode.ORBIT, now, est)
         return CommandResult(Result.ACCEPTED)
+
+    def _valid_areas(self, fence: Geofence, now: float, est: Estimate) -> Geofence:
+        """As PX4's Geofence::_updateFence: an area home does not satisfy is discarded, and
+        so is one the vehicle would breach at once when flying with a GF_ACTION."""
+        kept = areas_containing(fence, self.home_ned_m[0], self.home_ned_m[1])
+        if kept != fence:
+            self.notify(now, Severity.CRITICAL, "Geofence invalid, doesn't contain Home position")
+        if not self.landed and int(self.params.values()["GF_ACTION"]) != GeofenceAction.NONE:
+            here = areas_containing(kept, est.x, est.y)
+            if here != kept:
+                self.notify(now, Severity.CRITICAL, "Geofence invalid, doesn't contain current vehicle position")
+            kept = here
+        return kept
 
     @property
     def orbit_status(self) -> OrbitStatus | None:
