@@ -205,3 +205,43 @@ def test_autopilot_version_claims_fence_and_rally():
 
     assert CAPABILITIES & mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
     assert CAPABILITIES & mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+
+
+def _node_and_vehicle():
+    from gcs_bridge.mavlink.node import MavlinkNode
+    from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ
+
+    v = _airborne()
+    return MavlinkNode(v, CTX, {"gcs": GCS_RATES_HZ, "api": ONBOARD_RATES_HZ}), v
+
+
+
+def test_any_orbit_or_set_home_parameters_get_one_ack_and_never_raise():
+    hypothesis = pytest.importorskip("hypothesis")
+    from hypothesis import given, settings, strategies as st
+
+    from gcs_bridge.mavlink.node import Peer
+
+    node, v = _node_and_vehicle()
+    peer = Peer("api", ("127.0.0.1", 40000))
+    floats = st.floats(allow_nan=True, allow_infinity=True, width=32)
+    ints = st.integers(-2**31, 2**31 - 1)
+    mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    @settings(max_examples=150, deadline=None, derandomize=True)
+    @given(st.sampled_from([mavlink2.MAV_CMD_DO_ORBIT, mavlink2.MAV_CMD_DO_SET_HOME]), st.booleans(),
+           st.lists(floats, min_size=5, max_size=5), ints, ints,
+           st.sampled_from([0, 3, 5, 6, 1, 99]))
+    def check(command, as_int, p, x, y, frame):
+        if as_int:
+            msg = mavlink2.MAVLink_command_int_message(1, 1, frame, command, 0, 0, *p[:4], x, y, p[4])
+        else:
+            msg = mavlink2.MAVLink_command_long_message(1, 1, command, 0, *p[:4], float(x) / 1e7, float(y) / 1e7, p[4])
+        msg = mav.decode(bytearray(msg.pack(mav)))         # as it arrives: float32 params
+        out = node.handle(msg, v.time_s, peer)
+        acks = [o.message for o in out if o.message.get_type() == "COMMAND_ACK"]
+        assert len(acks) == 1 and acks[0].command == command
+        v.run_for(0.02)                                    # the vehicle keeps flying whatever was accepted
+
+    check()
+    assert v.snapshot().armed
