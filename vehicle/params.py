@@ -88,6 +88,12 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("NAV_MC_ALT_RAD", 0.8, 0.05, 200.0, "m", "waypoint acceptance altitude, multicopter"),
     ParamDef("MIS_DIST_1WP", 900.0, 0.0, 10000.0, "m", "the first waypoint must be nearer home than this (0: no check)"),
     ParamDef("MIS_TKO_LAND_REQ", 0.0, 0.0, 4.0, "", "mission requires 0 nothing, 1 takeoff, 2 landing, 3 both, 4 both or neither", integer=True),
+    # -- geofence, rally points and orbit (PX4's names, defaults and units) --
+    ParamDef("GF_ACTION", 2.0, 0.0, 5.0, "", "geofence breach: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land", integer=True),
+    ParamDef("GF_MAX_HOR_DIST", 0.0, 0.0, 10000.0, "m", "largest horizontal distance from home (0: no limit)"),
+    ParamDef("GF_MAX_VER_DIST", 0.0, 0.0, 10000.0, "m", "highest altitude above home (0: no limit)"),
+    ParamDef("RTL_TYPE", 0.0, 0.0, 1.0, "", "RTL destination: 0 closest of home and rally points, 1 closest rally point (home if none)", integer=True),
+    ParamDef("MC_ORBIT_RAD_MAX", 1000.0, 1.0, 10000.0, "m", "largest DO_ORBIT radius"),
 )
 
 _BY_NAME = {p.name: p for p in PARAMS}

@@ -245,4 +245,6 @@ def build_snapshot(time_s: float, state, acceleration_ned_mps2, voltages_v, af: 
         setpoint=modes.active_setpoint if modes.mode is FlightMode.OFFBOARD else None,
         counters=Counters(modes.commands_rejected, modes.setpoints_rejected, steps, control_steps),
         mission=modes.mission.progress,
+        home_ned_m=modes.home_ned_m,
+        orbit=modes.orbit_status,
     )
