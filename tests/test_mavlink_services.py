@@ -181,9 +181,9 @@ def test_request_autopilot_version_message_then_ack(node):
     assert all(o.to == API for o in out)
     av = out[0].message
     for cap in ("MAVLINK2", "COMMAND_INT", "PARAM_FLOAT", "SET_POSITION_TARGET_LOCAL_NED", "MISSION_INT",
-                "SET_ATTITUDE_TARGET"):
+                "SET_ATTITUDE_TARGET", "FTP"):
         assert av.capabilities & getattr(mavlink2, f"MAV_PROTOCOL_CAPABILITY_{cap}")
-    for cap in ("FTP", "FLIGHT_TERMINATION"):
+    for cap in ("FLIGHT_TERMINATION",):
         assert not av.capabilities & getattr(mavlink2, f"MAV_PROTOCOL_CAPABILITY_{cap}")
     assert av.uid != 0
     out = node.handle(command_long(520, 1), 1.0, API)                    # legacy request
@@ -193,7 +193,7 @@ def test_request_autopilot_version_message_then_ack(node):
 def test_request_home_position_and_a_message_we_lack(node):
     out = node.handle(command_long(512, mavlink2.MAVLINK_MSG_ID_HOME_POSITION), 1.0, GCS)
     assert kinds(out) == ["HOME_POSITION", "COMMAND_ACK"] and out[0].message.altitude == 488000
-    for lacking in (mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU, 395):   # 395 COMPONENT_INFORMATION: not even in our dialect
+    for lacking in (mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU, 396):   # 396 COMPONENT_INFORMATION_BASIC: not even in our dialect
         out = node.handle(command_long(512, lacking), 1.0, GCS)
         assert [(a.command, a.result) for a in acks(out)] == [(512, mavlink2.MAV_RESULT_UNSUPPORTED)] and len(out) == 1
 

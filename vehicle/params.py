@@ -35,6 +35,7 @@ class ParamDef:
     unit: str
     description: str
     integer: bool = False
+    values: tuple[tuple[float, str], ...] = ()   # named values of an enum parameter (ground stations list them)
 
 
 PARAMS: tuple[ParamDef, ...] = (
@@ -73,10 +74,12 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("BAT_LOW_THR", 0.15, 0.12, 0.5, "", "battery remaining below this: low (warning)"),
     ParamDef("BAT_CRIT_THR", 0.07, 0.05, 0.25, "", "battery remaining below this: critical (COM_LOW_BAT_ACT)"),
     ParamDef("BAT_EMERGEN_THR", 0.05, 0.03, 0.1, "", "battery remaining below this: emergency (COM_LOW_BAT_ACT)"),
-    ParamDef("COM_LOW_BAT_ACT", 0.0, 0.0, 3.0, "", "battery failsafe: 0 warning, 2 land at critical, 3 return at critical and land at emergency (1 is 0)", integer=True),
+    ParamDef("COM_LOW_BAT_ACT", 0.0, 0.0, 3.0, "", "battery failsafe: 0 warning, 2 land at critical, 3 return at critical and land at emergency (1 is 0)", integer=True,
+             values=((0, "Warning"), (2, "Land mode"), (3, "Return at critical level, land at emergency level"))),
     ParamDef("COM_RC_IN_MODE", 3.0, 0.0, 4.0, "", "stick input: 0 RC only (none in simulation), 1-4 MANUAL_CONTROL too", integer=True),
     ParamDef("COM_RC_LOSS_T", 0.5, 0.0, 35.0, "s", "manual control (stick) loss timeout -> NAV_RCL_ACT"),
-    ParamDef("NAV_RCL_ACT", 2.0, 0.0, 3.0, "", "on stick loss in a stick mode: 0 none, 1 hold, 2 return, 3 land", integer=True),
+    ParamDef("NAV_RCL_ACT", 2.0, 0.0, 3.0, "", "on stick loss in a stick mode: 0 none, 1 hold, 2 return, 3 land", integer=True,
+             values=((0, "Disabled"), (1, "Hold mode"), (2, "Return mode"), (3, "Land mode"))),
     ParamDef("MPC_VEL_MANUAL", 10.0, 1.0, 20.0, "m/s", "horizontal speed at full stick (POSCTL)"),
     ParamDef("MPC_MAN_TILT_MAX", 35.0, 1.0, 70.0, "deg", "tilt at full stick (ALTCTL)"),
     ParamDef("MPC_MAN_Y_MAX", 150.0, 1.0, 400.0, "deg/s", "yaw rate at full stick"),

@@ -70,8 +70,9 @@ CAPABILITIES = (
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_FTP                    # read-only MAVLink FTP (component metadata)
 )
-# Not claimed: FTP (requests get a NAK), TERRAIN, FLIGHT_TERMINATION.
+# Not claimed: TERRAIN, FLIGHT_TERMINATION.
 
 # PX4 version encoding: major << 24 | minor << 16 | patch << 8 | type (0xFF release).
 # We report the PX4 behaviour we emulate, so clients pick their PX4 code paths;
@@ -155,6 +156,7 @@ class CommandService:
             mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_message_interval,
             mavlink2.MAV_CMD_PREFLIGHT_STORAGE: self._preflight_storage,
         }
+        self._messages: dict[int, Callable[[float], mavlink2.MAVLink_message]] = {}
 
     def register(self, command: int, handler: Callable[[CommandArgs, float, Hashable, LinkStreams],
                                                        tuple[list[Outgoing], CommandResult]]) -> None:
@@ -163,6 +165,13 @@ class CommandService:
         if command in self._handlers:
             raise ValueError(f"command {command} already has a handler")
         self._handlers[command] = handler
+
+    def register_message(self, msgid: int, build: Callable[[float], mavlink2.MAVLink_message]) -> None:
+        """Let another service answer MAV_CMD_REQUEST_MESSAGE for one message id
+        (``build(now_s)``; e.g. COMPONENT_METADATA, which no stream encoder has)."""
+        if msgid in self._messages:
+            raise ValueError(f"message {msgid} already has a builder")
+        self._messages[msgid] = build
 
     # ---- entry points ------------------------------------------------------
 
@@ -325,6 +334,9 @@ class CommandService:
             return [], CommandResult(Result.DENIED, "param1 is not a message id")
         if msgid == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return [Outgoing(self.autopilot_version(), sender)], CommandResult(Result.ACCEPTED)
+        build = self._messages.get(msgid)
+        if build is not None:
+            return [Outgoing(build(now_s), sender)], CommandResult(Result.ACCEPTED)
         name = NAME_BY_MSGID.get(msgid)
         if name is None or name not in ENCODERS:
             return [], CommandResult(Result.UNSUPPORTED)

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.commands import CommandService
+from gcs_bridge.mavlink.component_messages import MAVLINK_MSG_ID_COMPONENT_INFORMATION, MAVLINK_MSG_ID_COMPONENT_METADATA
+from gcs_bridge.mavlink.component_metadata import metadata_for
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.flyview import FlyViewCommands
@@ -149,7 +151,13 @@ class MavlinkNode:
         self.mission = MissionService(ctx, self.texts, getattr(vehicle, "plans", None))   # the vehicle's own plans
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
-        self.ftp = FtpService(ctx)
+        # component metadata (QGC's parameter descriptions): built once per parameter set, shared by a swarm
+        metadata = metadata_for(vehicle.params.definitions())
+        self.ftp = FtpService(ctx, metadata.files)
+        self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_METADATA,
+                                       lambda now_s: metadata.component_metadata(int(now_s * 1000)))
+        self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_INFORMATION,
+                                       lambda now_s: metadata.component_information(int(now_s * 1000)))
         self.counters = NodeCounters()
 
     def cap_stream_rates(self, max_hz: float, now_s: float = 0.0) -> None:
@@ -210,6 +218,7 @@ class MavlinkNode:
         schedule are not this node's to send)."""
         times = [link.streams.deadline() for link in self.links.values() if link.shared is None]
         times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline()]
+        times.append(self.ftp.deadline())
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
@@ -230,6 +239,7 @@ class MavlinkNode:
         out.extend(self.offboard.on_timer(now_s))
         out.extend(self.manual.on_timer(now_s))
         out.extend(self.mission.on_timer(now_s))
+        out.extend(self.ftp.on_timer(now_s))
         self.counters.sent += len(out)
         return out
 
