@@ -75,9 +75,10 @@ class FileTree:
                 parent, name = parts[:depth - 1], parts[depth - 1]
                 dirs.setdefault(parts[:depth], {})
                 dirs.setdefault(parent, {})[name] = DirEntry(name, EntryKind.DIRECTORY)
+            dirs.setdefault(parts[:-1], {})[parts[-1]] = DirEntry(parts[-1], EntryKind.FILE, len(content))
+        for parts in tree:
             if parts in dirs:
                 raise ValueError(f"{'/'.join(parts)!r} is both a file and a directory")
-            dirs.setdefault(parts[:-1], {})[parts[-1]] = DirEntry(parts[-1], EntryKind.FILE, len(content))
         self._files = MappingProxyType(tree)
         self._dirs = {d: tuple(sorted(entries.values(), key=lambda e: e.name)) for d, entries in dirs.items()}
         self._crcs = {parts: px4_crc32(content) for parts, content in tree.items()}
