@@ -154,9 +154,13 @@ class ComponentMetadata:
                                                      self.general_uri.encode("ascii"), 0, b"")
 
 
-@functools.lru_cache(maxsize=8)
 def metadata_for(definitions: tuple[ParamDef, ...] = PARAMS) -> ComponentMetadata:
-    """Build (once per parameter set) the general and parameter metadata files."""
+    """The general and parameter metadata files of a parameter set (built once per set)."""
+    return _build(tuple(definitions))
+
+
+@functools.lru_cache(maxsize=8)
+def _build(definitions: tuple[ParamDef, ...]) -> ComponentMetadata:
     parameters_json = _json_bytes(parameter_metadata(definitions))
     parameters_xz = _xz(parameters_json)
     parameters_crc = px4_crc32(parameters_xz)
