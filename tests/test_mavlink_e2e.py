@@ -207,7 +207,7 @@ def test_qgroundcontrol_style_connect_leaves_no_request_unanswered(mavquad_vehic
             count = c.wait_type("MISSION_COUNT", lambda m, t=mission_type: m.mission_type == t)
             assert count.count == 0 and count.target_system == 255
 
-        ack = c.command(mavlink2.MAV_CMD_REQUEST_MESSAGE, 395, expect=mavlink2.MAV_RESULT_UNSUPPORTED)   # COMPONENT_INFORMATION
+        ack = c.command(mavlink2.MAV_CMD_REQUEST_MESSAGE, 395)   # COMPONENT_INFORMATION: the metadata URI (test_ftp_e2e)
         assert ack.target_system == 255 and ack.target_component == 190
         c.command(mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAVLINK_MSG_ID_HOME_POSITION)
         # "Go to location" on the ground: refused for now, with PX4's kind of answer and the reason
