@@ -182,7 +182,11 @@ def test_open_read_and_their_errors():
 
 
 def burst(s: FtpServer, seq: int, offset: int = 0, limit: int = 1000) -> list[FtpPayload]:
-    assert s.handle(req(Opcode.BURST_READ_FILE, seq=seq, offset=offset, size=MAX_DATA_LEN), 0.0) == []
+    return burst_in(s, seq, offset=offset, limit=limit)
+
+
+def burst_in(s: FtpServer, seq: int, *, session: int = 0, offset: int = 0, limit: int = 1000) -> list[FtpPayload]:
+    assert s.handle(req(Opcode.BURST_READ_FILE, seq=seq, session=session, offset=offset, size=MAX_DATA_LEN), 0.0) == []
     packets = []
     while s.streaming:
         packets += [p for p, _to in s.stream(3)]
@@ -296,6 +300,25 @@ def test_a_re_sent_read_is_read_again_and_a_re_sent_terminate_is_not_done_twice(
     t1 = one(s, req(Opcode.TERMINATE_SESSION, seq=3))
     t2 = one(s, req(Opcode.TERMINATE_SESSION, seq=3))    # not InvalidSession: the kept ACK again
     assert t1 == t2 and t1.opcode == Opcode.ACK and s.counters.resent_replies == 1
+
+
+def test_the_open_session_has_the_id_the_client_asked_for():
+    s = FtpServer(TREE)
+    r = one(s, req(Opcode.OPEN_FILE_RO, b"etc/extras/small.bin", session=111))
+    assert r.opcode == Opcode.ACK and r.session == 111          # QGC and MAVSDK ask for 0 and get 0, as from PX4
+    assert one(s, req(Opcode.READ_FILE, seq=1, session=111)).data == SMALL[:MAX_DATA_LEN]
+    assert nak(one(s, req(Opcode.READ_FILE, seq=2, session=0))) == (FtpError.INVALID_SESSION,)
+    packets = burst_in(s, seq=3, session=111)
+    assert {p.session for p in packets} == {111} and nak(packets[-1]) == (FtpError.EOF,)
+    assert nak(one(s, req(Opcode.TERMINATE_SESSION, seq=20, session=0))) == (FtpError.INVALID_SESSION,)
+    assert one(s, req(Opcode.TERMINATE_SESSION, seq=21, session=111)).opcode == Opcode.ACK
+
+
+def test_a_new_operation_that_starts_again_at_seq_0_is_not_taken_for_a_re_send():
+    s = FtpServer(TREE)                                   # MAVProxy: a new session id, seq from 0 again
+    assert nak(one(s, req(Opcode.OPEN_FILE_RO, b"@PARAM/param.pck", seq=0, session=110))) == (FtpError.FILE_NOT_FOUND,)
+    r = one(s, req(Opcode.OPEN_FILE_RO, b"etc/readme.txt", seq=0, session=111))
+    assert r.opcode == Opcode.ACK and r.session == 111 and s.counters.resent_replies == 0
 
 
 def test_sequence_numbers_wrap():

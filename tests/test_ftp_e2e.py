@@ -7,7 +7,7 @@
 * MAVSDK 4.1's ComponentMetadata plugin: it asks COMPONENT_METADATA itself,
   downloads and inflates both files over FTP and hands out the parameter JSON.
 
-Every wait is bounded in wall time. Instances 34 (MAVSDK) and 39 (pymavlink).
+Every wait is bounded in wall time. Instances 5 (pymavlink), 6 (MAVSDK) and 7 (MAVProxy).
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def mavftp_get(ftp: mavftp.MAVFTP, remote: str, local: Path) -> bytes:
 
 
 def test_pymavlink_mavftp_downloads_the_metadata_its_uris_name(mavquad_vehicle, tmp_path, monkeypatch, caplog):
-    v = mavquad_vehicle(39, speed=2.0)
+    v = mavquad_vehicle(5, speed=2.0)
     conn = mavutil.mavlink_connection(v.gcs_udpout, source_system=255, source_component=190)
     try:
         conn.mav.heartbeat_send(6, 8, 0, 0, 0)
@@ -112,7 +112,7 @@ def test_pymavlink_mavftp_downloads_the_metadata_its_uris_name(mavquad_vehicle, 
 
 def test_mavsdk_component_metadata_gets_the_parameter_descriptions(mavquad_vehicle):
     mavsdk = pytest.importorskip("mavsdk")
-    v = mavquad_vehicle(34, speed=2.0)
+    v = mavquad_vehicle(6, speed=2.0)
     asyncio.run(asyncio.wait_for(_mavsdk_metadata(mavsdk, v), 120))
 
 
@@ -147,3 +147,26 @@ async def _mavsdk_metadata(mavsdk, v) -> None:
         params = {p["name"]: p for p in json.loads(parameter_json)["parameters"]}
         assert set(params) == {p.name for p in PARAMS}
         assert params["MPC_TILTMAX_AIR"]["units"] == "deg" and params["MPC_TILTMAX_AIR"]["max"] == 70
+
+
+def test_mavproxy_ftp_module_gets_the_metadata_and_its_crcs_match(mavquad_vehicle, tmp_path):
+    from test_mavproxy import MAVPROXY, MavproxySession
+    if MAVPROXY is None:
+        pytest.skip("MAVProxy is not installed (pip install -e '.[test]')")
+    v = mavquad_vehicle(7, speed=2.0)
+    mp = MavproxySession(v.gcs_port, v.sysid, tmp_path)
+    try:
+        mp.expect(f"Detected vehicle {v.sysid}:1", 15)
+        mp.expect("parameters", 30)                   # its param fetch (FTP @PARAM/param.pck: FileNotFound, then the list)
+        local = tmp_path / "parameters.json.xz"
+        mp.send(f"ftp get etc/extras/parameters.json.xz {local}")
+        mp.expect(re.compile(r"Wrote \d+ bytes to .*parameters\.json\.xz"), 30)
+        params = json.loads(lzma.decompress(local.read_bytes()))
+        validate(params, "parameter", allowed={"version: 1 is less than the minimum of 3"})
+        assert [p["name"] for p in params["parameters"]] == [p.name for p in PARAMS]
+        # MAVProxy computes the local file's CRC as ArduPilot and PX4 do and asks the vehicle's CalcFileCRC32
+        mp.send(f"ftp crccmp {local} etc/extras")
+        match = mp.expect(re.compile(r"crccmp: (\d+) match, (\d+) differ, (\d+) missing, (\d+) errors"), 30)
+        assert match.groups() == ("1", "0", "0", "0"), mp.tail()
+    finally:
+        mp.close()

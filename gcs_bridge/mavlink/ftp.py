@@ -6,7 +6,7 @@ files. Two layers:
 
 * :class:`FtpServer` -- one PX4 ``MavlinkFTP`` instance: payloads in, payloads
   out, the wall time as an argument. PX4 runs one per MAVLink instance (link),
-  with one session (id 0).
+  with one session.
 * :class:`FtpService` -- the node's microservice: FILE_TRANSFER_PROTOCOL
   messages in, messages out, one server per link (so sessions are bounded by
   the links), and the burst stream paced through ``deadline``/``on_timer``.
@@ -44,10 +44,21 @@ What PX4 does, and so this server:
   was closed without activity").
 * An unknown opcode is UnknownCommand; a size over 239 is InvalidDataSize.
 
-Where this differs from PX4 on purpose: PX4 starts a burst (and tries a write)
-with session 0 even when no file is open, and then streams from a stale file
-size; here both are InvalidSession. Opening a directory read-only is FailErrno
-EISDIR here (PX4 opens it and fails on the first read).
+Where this differs from PX4 on purpose, each for a real client:
+
+* Session ids. PX4 answers every open with session 0 and refuses any other id.
+  Here the open's ACK carries the id the client asked for (ArduPilot does that
+  too), and later requests must use it. QGC and MAVSDK ask for 0 and adopt
+  whatever the ACK says, so they see PX4's behaviour; pymavlink's MAVFTP adopts
+  it too; MAVProxy 1.8.75 picks a random id and routes replies by it, so with
+  PX4's 0 its ``ftp get`` times out.
+* A re-sent request is recognised by its seq, session and opcode, not by its
+  seq alone: MAVProxy starts every operation at seq 0, and PX4's test would
+  answer a new open with the NAK of the previous operation's open.
+* PX4 starts a burst (and tries a write) with session 0 even when no file is
+  open, and then streams from a stale file size; here both are InvalidSession.
+  Opening a directory read-only is FailErrno EISDIR here (PX4 opens it and
+  fails on the first read).
 
 Clocks: the idle timeout and the burst pacing wait on a peer or protect it, so
 they count wall time (``wall_clock``, seconds, monotonic): a vehicle at
@@ -170,9 +181,9 @@ class FtpPayload:
             return FtpError.FAIL
 
 
-def _ack(request: FtpPayload, data: bytes = b"", *, session: int | None = None) -> FtpPayload:
-    return FtpPayload((request.seq + 1) & 0xFFFF, request.session if session is None else session, Opcode.ACK,
-                      len(data), request.opcode, False, request.offset, data)
+def _ack(request: FtpPayload, data: bytes = b"") -> FtpPayload:
+    return FtpPayload((request.seq + 1) & 0xFFFF, request.session, Opcode.ACK, len(data), request.opcode, False,
+                      request.offset, data)
 
 
 def _nak(request: FtpPayload, error: FtpError, errno_value: int | None = None) -> FtpPayload:
@@ -185,6 +196,7 @@ def _nak(request: FtpPayload, error: FtpError, errno_value: int | None = None) -
 class _Session:
     """The one open file (PX4's _session_info)."""
 
+    session_id: int
     content: bytes
     last_request_wall: float
     streaming: bool = False
@@ -213,7 +225,7 @@ class FtpServer:
         self.counters = counters if counters is not None else FtpCounters()
         self._session: _Session | None = None
         self._last_reply: FtpPayload | None = None
-        self._last_reply_to: Hashable = None
+        self._last_request: tuple[int, int, int] | None = None    # (seq, session, opcode) it answered
 
     # ---- requests ------------------------------------------------------------
 
@@ -222,7 +234,8 @@ class FtpServer:
         self.counters.requests += 1
         self._close_if_idle(now_wall)
         last = self._last_reply
-        if last is not None and (request.seq + 1) & 0xFFFF == last.seq and request.size <= MAX_DATA_LEN:
+        if last is not None and (request.seq, request.session, request.opcode) == self._last_request \
+                and (request.seq + 1) & 0xFFFF == last.seq:
             self.counters.resent_replies += 1
             return [(last, sender)]
         if self._session is not None:
@@ -232,16 +245,22 @@ class FtpServer:
         else:
             reply = self._dispatch(request, now_wall, sender)
         self._last_reply = None
+        self._last_request = (request.seq, request.session, request.opcode)
         if reply is None:           # a burst started: its packets are the replies
             return []
-        return [(self._reply(reply, sender), sender)]
+        return [(self._reply(reply), sender)]
 
-    def _reply(self, reply: FtpPayload, to: Hashable) -> FtpPayload:
+    def _reply(self, reply: FtpPayload) -> FtpPayload:
         if reply.opcode == Opcode.NAK:
             self.counters.naks += 1
         if reply.size <= LAST_REPLY_MAX_DATA:
-            self._last_reply, self._last_reply_to = reply, to
+            self._last_reply = reply
         return reply
+
+    def _open(self, req: FtpPayload) -> _Session | None:
+        """The open session if ``req`` names it."""
+        s = self._session
+        return s if s is not None and req.session == s.session_id else None
 
     def _close_if_idle(self, now_wall: float) -> None:
         s = self._session
@@ -256,7 +275,7 @@ class FtpServer:
         if op == Opcode.NONE:
             return _ack(req, req.data)
         if op == Opcode.TERMINATE_SESSION:
-            if req.session != 0 or self._session is None:
+            if self._open(req) is None:
                 return _nak(req, FtpError.INVALID_SESSION)
             self._session = None
             return _ack(req)
@@ -273,18 +292,18 @@ class FtpServer:
                 if files.is_directory(req.path):
                     return _nak(req, FtpError.FAIL_ERRNO, errno.EISDIR)
                 return _nak(req, FtpError.FILE_NOT_FOUND)
-            self._session = _Session(content, now_wall)
-            return _ack(req, struct.pack("<I", len(content)), session=0)
+            self._session = _Session(req.session, content, now_wall)
+            return _ack(req, struct.pack("<I", len(content)))
         if op == Opcode.READ_FILE:
-            s = self._session
-            if req.session != 0 or s is None:
+            s = self._open(req)
+            if s is None:
                 return _nak(req, FtpError.INVALID_SESSION)
             if req.offset >= len(s.content):
                 return _nak(req, FtpError.EOF)
             return _ack(req, s.content[req.offset:req.offset + MAX_DATA_LEN])
         if op == Opcode.BURST_READ_FILE:
-            s = self._session
-            if req.session != 0 or s is None:
+            s = self._open(req)
+            if s is None:
                 return _nak(req, FtpError.INVALID_SESSION)
             s.streaming, s.stream_offset, s.stream_sent_bytes = True, req.offset, 0
             s.stream_seq, s.stream_to = (req.seq + 1) & 0xFFFF, sender
@@ -302,7 +321,7 @@ class FtpServer:
                 return _nak(req, FtpError.NO_SESSIONS_AVAILABLE)
             return _nak(req, FtpError.FAIL_ERRNO, errno.EROFS)
         if op == Opcode.WRITE_FILE:
-            if req.session != 0 or self._session is None:
+            if self._open(req) is None:
                 return _nak(req, FtpError.INVALID_SESSION)
             return _nak(req, FtpError.FAIL_ERRNO, errno.EBADF)
         if op in (Opcode.REMOVE_FILE, Opcode.REMOVE_DIRECTORY, Opcode.TRUNCATE_FILE):
@@ -351,18 +370,20 @@ class FtpServer:
             s.stream_seq = (seq + 1) & 0xFFFF
             offset = s.stream_offset
             if offset >= len(s.content):
-                packet = FtpPayload(seq, 0, Opcode.NAK, 1, Opcode.BURST_READ_FILE, False, offset, bytes([FtpError.EOF]))
+                packet = FtpPayload(seq, s.session_id, Opcode.NAK, 1, Opcode.BURST_READ_FILE, False, offset,
+                                    bytes([FtpError.EOF]))
                 s.streaming = False
             else:
                 data = s.content[offset:offset + MAX_DATA_LEN]
                 s.stream_offset += len(data)
                 s.stream_sent_bytes += len(data)
                 done = s.stream_sent_bytes > BURST_CHUNK_BYTES
-                packet = FtpPayload(seq, 0, Opcode.ACK, len(data), Opcode.BURST_READ_FILE, done, offset, data)
+                packet = FtpPayload(seq, s.session_id, Opcode.ACK, len(data), Opcode.BURST_READ_FILE, done, offset,
+                                    data)
                 if done:
                     s.streaming = False
             self.counters.burst_packets += 1
-            out.append((self._reply(packet, s.stream_to), s.stream_to))
+            out.append((self._reply(packet), s.stream_to))
         return out
 
 
