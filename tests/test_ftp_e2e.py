@@ -158,6 +158,9 @@ def test_mavproxy_ftp_module_gets_the_metadata_and_its_crcs_match(mavquad_vehicl
     try:
         mp.expect(f"Detected vehicle {v.sysid}:1", 15)
         mp.expect("parameters", 30)                   # its param fetch (FTP @PARAM/param.pck: FileNotFound, then the list)
+        mp.send("ftp list etc/extras")
+        size = len(metadata_for(PARAMS).files.file("etc/extras/parameters.json.xz"))
+        mp.expect(re.compile(rf"parameters\.json\.xz\s+{size}\b"), 30)
         local = tmp_path / "parameters.json.xz"
         mp.send(f"ftp get etc/extras/parameters.json.xz {local}")
         mp.expect(re.compile(r"Wrote \d+ bytes to .*parameters\.json\.xz"), 30)
