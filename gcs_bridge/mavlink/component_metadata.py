@@ -126,8 +126,14 @@ def _json_bytes(document: dict) -> bytes:
     return json.dumps(document, ensure_ascii=True).encode("ascii")
 
 
+# PX4's build compresses with preset 9 (a 64 MiB dictionary: ~80 ms and hundreds of MiB to
+# compress here, 64 MiB for a decoder to allocate). The files are a few kB, so a 64 KiB
+# dictionary holds them whole: the same bytes out of the decoder, the same size, ~5 ms.
+_XZ_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 9, "dict_size": 1 << 16}]
+
+
 def _xz(data: bytes) -> bytes:
-    return lzma.compress(data, format=lzma.FORMAT_XZ, preset=9)     # as PX4's build: lzma preset 9
+    return lzma.compress(data, format=lzma.FORMAT_XZ, filters=_XZ_FILTERS)
 
 
 @dataclass(frozen=True, slots=True)
