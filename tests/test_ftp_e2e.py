@@ -17,6 +17,7 @@ import json
 import logging
 import lzma
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -163,7 +164,13 @@ def test_mavproxy_ftp_module_gets_the_metadata_and_its_crcs_match(mavquad_vehicl
         mp.expect(re.compile(rf"parameters\.json\.xz\s+{size}\b"), 30)
         local = tmp_path / "parameters.json.xz"
         mp.send(f"ftp get etc/extras/parameters.json.xz {local}")
-        mp.expect(re.compile(r"Wrote \d+ bytes to .*parameters\.json\.xz"), 30)
+        wrote = mp.expect(re.compile(r"Wrote (\d+) bytes to .*parameters\.json\.xz"), 30)
+        assert int(wrote.group(1)) == size
+        # MAVProxy prints that line before it closes the file: wait (bounded) for the bytes to land
+        for _ in range(100):
+            if local.stat().st_size == size:
+                break
+            time.sleep(0.05)
         params = json.loads(lzma.decompress(local.read_bytes()))
         validate(params, "parameter", allowed={"version: 1 is less than the minimum of 3"})
         assert [p["name"] for p in params["parameters"]] == [p.name for p in PARAMS]
