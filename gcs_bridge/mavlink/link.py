@@ -27,6 +27,11 @@ datagram by reading their target byte (:mod:`gcs_bridge.mavlink.routing`): in
 a swarm, QGroundControl sends every vehicle's traffic to every vehicle. They
 are counted (``foreign_in``), not decoded, and are no errors in SYS_STATUS.
 
+With MAVLink 2 signing on (:mod:`gcs_bridge.mavlink.signing`), frames that
+are unsigned, signed with another key or replayed are cut out next, also
+before any decode or tlog write, and counted per reason; what is left is marked
+with pymavlink's ``get_signed()``, and every frame sent is signed.
+
 A :class:`VehicleEndpoint` is one vehicle's MAVLink side: its sans-I/O
 :class:`~gcs_bridge.mavlink.node.MavlinkNode`, its links and its place in the
 vehicle's event log. :class:`MavlinkBridge` is the runtime's Port over one or
@@ -63,7 +68,8 @@ from gcs_bridge.mavlink.framing import Framer
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
-from gcs_bridge.mavlink.routing import drop_foreign_frames
+from gcs_bridge.mavlink.routing import INCOMPAT_SIGNED, SIGNATURE_LEN, drop_foreign_frames
+from gcs_bridge.mavlink.signing import Signing, carries_key, checkpoint_all, mark_signed, screen_into
 from gcs_bridge.mavlink.telemetry import (
     DEFAULT_HOME,
     GCS_RATES_HZ,
@@ -145,6 +151,14 @@ class LinkCounters:
     datagrams_out: int = 0   # sendto calls that succeeded (a bundle of frames each)
     send_errors: int = 0
     receive_errors: int = 0
+    # MAVLink 2 signing (gcs_bridge.mavlink.signing): frames cut out before any decode
+    unsigned_in: int = 0     # unsigned (or MAVLink 1) and not on the allow-list
+    badsig_in: int = 0       # signed with another key, or altered
+    replayed_in: int = 0     # timestamp not newer than its stream's
+
+    @property
+    def signing_rejected(self) -> int:
+        return self.unsigned_in + self.badsig_in + self.replayed_in
 
 
 class UdpLink:
@@ -156,7 +170,12 @@ class UdpLink:
         compid: int = mavlink2.MAV_COMP_ID_AUTOPILOT1,
         tlog: TlogWriter | None = None,
         wall_clock: Callable[[], float] = time.time,
+        signing: Signing | None = None,
+        link_id: int = 0,
     ) -> None:
+        """``signing``: the vehicle's signing state, shared by its links (each
+        with its own ``link_id``); while it has a key, frames out are signed and
+        frames in are screened."""
         host, port = plan.bind
         if port in RESERVED_PORTS:
             raise ValueError(f"link {plan.name}: port {port} belongs to the ground station/API client; bind another")
@@ -172,8 +191,10 @@ class UdpLink:
         self._sock.setblocking(False)
         self.bound: Address = self._sock.getsockname()
         self.sysid = sysid
-        self.framer = Framer(sysid, compid)      # frames and sequence numbers of everything this link sends
-        self._mav = mavlink2.MAVLink(None, sysid, compid)   # pymavlink's packer, for a link that signs
+        self.signing = signing
+        self.link_id = link_id
+        # frames, sequence numbers (and signatures) of everything this link sends
+        self.framer = Framer(sysid, compid, signing=signing, link_id=link_id)
         self._parsers: dict[Address, mavlink2.MAVLink] = {}
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self._tlog = tlog
@@ -236,13 +257,21 @@ class UdpLink:
                 self.counters.foreign_in += foreign
                 if not data:
                     continue
+            signing = self.signing if self.signing is not None and self.signing.key is not None else None
+            if signing is not None:       # signing on: rejects go before any decode or tlog write
+                data, unframed = screen_into(data, signing, self.counters)
+                bad_total += unframed
+                if not data:
+                    continue
             self.counters.datagrams_decoded += 1
             msgs, bad = self.parse_datagram(data, addr)
             bad_total += bad
             if msgs:
                 self._remember(addr)
                 for m in msgs:
-                    if self._tlog is not None:
+                    if signing is not None:
+                        mark_signed(m)      # get_signed(): verified with the vehicle's key
+                    if self._tlog is not None and not carries_key(m):
                         self._tlog.write(m.get_msgbuf(), self._wall_clock())
                     out.append((addr, m))
         self.counters.frames_in += len(out)
@@ -262,15 +291,9 @@ class UdpLink:
     # ---- send ----------------------------------------------------------------
 
     def pack(self, msg: mavlink2.MAVLink_message) -> bytes:
-        """``msg`` as this link's next frame (framing.Framer; pymavlink's own
-        pack on a link that signs, with the same sequence numbers)."""
-        mav = self._mav
-        if mav.signing.sign_outgoing:
-            mav.seq = self.framer.seq
-            frame = msg.pack(mav)
-            self.framer.seq = (mav.seq + 1) & 0xFF
-        else:
-            frame = self.framer.frame(msg)
+        """``msg`` as this link's next frame (framing.Framer; signed while the
+        vehicle's signing has a key)."""
+        frame = self.framer.frame(msg)
         self.counters.frames_out += 1
         if self._tlog is not None:
             self._tlog.write(frame, self._wall_clock())
@@ -326,6 +349,9 @@ class UdpLink:
         framer, counters = self.framer, self.counters
         framer.seq = (framer.seq + count) & 0xFF
         counters.frames_out += count
+        signing = self.signing
+        if signing is not None and signing.key is not None:
+            frames = signing.sign_frames(frames, self.link_id)
         if self._tlog is None and len(frames) <= MAX_BUNDLE_BYTES:
             if self._pending:
                 self.queue_frames(frames)
@@ -378,11 +404,11 @@ class UdpLink:
 
 
 def split_frames(data: bytes) -> list[bytes]:
-    """Back-to-back unsigned MAVLink 2 frames -> each frame (by its length byte)."""
+    """Back-to-back MAVLink 2 frames -> each frame (by its length byte and signed flag)."""
     out = []
     i, n = 0, len(data)
     while i < n:
-        end = i + FRAME_OVERHEAD + data[i + 1]
+        end = i + FRAME_OVERHEAD + data[i + 1] + (SIGNATURE_LEN if data[i + 2] & INCOMPAT_SIGNED else 0)
         out.append(data[i:end])
         i = end
     return out
@@ -478,17 +504,23 @@ class VehicleEndpoint:
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
         shared: Mapping[str, SharedSchedule] | None = None,
+        signing: Signing | None = None,
     ) -> VehicleEndpoint:
         """Bind every planned link (closing those already open if one fails).
         ``messages``: share encoded messages with the zenoh mirror (see
         MessageCache). ``rate_cap_hz``: no stream of any link faster than this.
         ``shared``: link name -> the swarm's schedule that link follows (its
-        streams are then the batch encoder's to send; see fleet_streams)."""
+        streams are then the batch encoder's to send; see fleet_streams).
+        ``signing``: the vehicle's MAVLink 2 signing (by default none until a
+        SETUP_SIGNING, held in memory); link i of ``plans`` has link id i."""
         links: list[UdpLink] = []
+        signing = Signing() if signing is None else signing
         try:
-            for plan in plans:
-                links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog))
-            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared)
+            for link_id, plan in enumerate(plans):
+                links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog,
+                                     signing=signing, link_id=link_id))
+            node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared,
+                               signing=signing)
             if rate_cap_hz is not None:
                 node.cap_stream_rates(rate_cap_hz)
             return cls(vehicle, node, links, tlog=tlog)
@@ -530,9 +562,12 @@ class VehicleEndpoint:
         all of it leave together, after it."""
         c = link.counters
         before = c.datagrams_in + c.receive_errors
+        rejected_before = c.signing_rejected
         messages, bad = link.receive(max_datagrams)
         if bad:
             self.node.note_bad_frames(bad)
+        if c.signing_rejected != rejected_before:
+            self.node.note_rejected_frames(c.signing_rejected - rejected_before)
         for addr, msg in messages:
             self._queue(self.node.handle(msg, now_s, Peer(link.name, addr)))
         self.flush()
@@ -577,6 +612,7 @@ class SwarmMember:
     ctx: TelemetryContext
     plans: tuple[LinkPlan, ...]
     messages: MessageCache | None = None
+    signing: Signing | None = None    # this vehicle's signing state (its own, even with the swarm's key)
 
     @classmethod
     def for_instance(
@@ -660,9 +696,11 @@ class MavlinkBridge:
         tlog: TlogWriter | None = None,
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
+        signing: Signing | None = None,
     ) -> MavlinkBridge:
         """The bridge of one vehicle (``mavquad run``); see VehicleEndpoint.open."""
-        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz)])
+        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz,
+                                         signing=signing)])
 
     @classmethod
     def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None,
@@ -689,7 +727,7 @@ class MavlinkBridge:
                 shared = {p.name: schedules[p.name].schedule for p in m.plans
                           if p.name in schedules and dict(p.rates_hz) == schedules[p.name].rates}
                 endpoints.append(VehicleEndpoint.open(m.vehicle, m.ctx, m.plans, messages=m.messages,
-                                                      rate_cap_hz=rate_cap_hz, shared=shared))
+                                                      rate_cap_hz=rate_cap_hz, shared=shared, signing=m.signing))
             streams = None
             if schedules:
                 streams = FleetStreams(members[0].vehicle.fleet, endpoints, {n: s.schedule for n, s in schedules.items()})
@@ -792,6 +830,7 @@ class MavlinkBridge:
         self._selector.close()
         for endpoint in self.endpoints:
             endpoint.close()
+        checkpoint_all(e.node.signing for e in self.endpoints)   # the last timestamps, beside their keys
 
     def totals(self) -> dict[str, int]:
         """The counters of every vehicle and link, summed (the summary line's figures)."""
@@ -804,6 +843,7 @@ class MavlinkBridge:
             "foreign": sum(link.counters.foreign_in for link in links),
             "out": sum(link.counters.frames_out for link in links),
             "send_errors": sum(link.counters.send_errors for link in links),
+            "sig_rejected": sum(link.counters.signing_rejected for link in links),
             "commands": sum(n.commands.counters.received for n in nodes),
             "setpoints": sum(n.offboard.counters.accepted for n in nodes),
             "setpoints_rejected": sum(n.offboard.counters.rejected for n in nodes),
