@@ -73,8 +73,9 @@ CAPABILITIES = (
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_FTP                    # read-only MAVLink FTP (component metadata)
 )
-# Not claimed: FTP (requests get a NAK), TERRAIN, FLIGHT_TERMINATION.
+# Not claimed: TERRAIN, FLIGHT_TERMINATION.
 
 # PX4 version encoding: major << 24 | minor << 16 | patch << 8 | type (0xFF release).
 # We report the PX4 behaviour we emulate, so clients pick their PX4 code paths;
@@ -159,6 +160,10 @@ class CommandService:
             mavlink2.MAV_CMD_PREFLIGHT_STORAGE: self._preflight_storage,
             mavlink2.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._request_protocol_version,
         }
+        # messages that REQUEST_MESSAGE may ask for and no stream encoder builds
+        self._messages: dict[int, Callable[[float], mavlink2.MAVLink_message]] = {
+            MAVLINK_MSG_ID_PROTOCOL_VERSION: lambda now_s: protocol_version(),
+        }
 
     def register(self, command: int, handler: Callable[[CommandArgs, float, Hashable, LinkStreams],
                                                        tuple[list[Outgoing], CommandResult]]) -> None:
@@ -167,6 +172,13 @@ class CommandService:
         if command in self._handlers:
             raise ValueError(f"command {command} already has a handler")
         self._handlers[command] = handler
+
+    def register_message(self, msgid: int, build: Callable[[float], mavlink2.MAVLink_message]) -> None:
+        """Let another service answer MAV_CMD_REQUEST_MESSAGE for one message id
+        (``build(now_s)``; e.g. COMPONENT_METADATA, which no stream encoder has)."""
+        if msgid in self._messages:
+            raise ValueError(f"message {msgid} already has a builder")
+        self._messages[msgid] = build
 
     # ---- entry points ------------------------------------------------------
 
@@ -329,8 +341,9 @@ class CommandService:
             return [], CommandResult(Result.DENIED, "param1 is not a message id")
         if msgid == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return [Outgoing(self.autopilot_version(), sender)], CommandResult(Result.ACCEPTED)
-        if msgid == MAVLINK_MSG_ID_PROTOCOL_VERSION:
-            return [Outgoing(protocol_version(), sender)], CommandResult(Result.ACCEPTED)
+        build = self._messages.get(msgid)
+        if build is not None:
+            return [Outgoing(build(now_s), sender)], CommandResult(Result.ACCEPTED)
         name = NAME_BY_MSGID.get(msgid)
         if name is None or name not in ENCODERS:
             return [], CommandResult(Result.UNSUPPORTED)

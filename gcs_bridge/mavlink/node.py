@@ -33,6 +33,8 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.commands import CommandService
+from gcs_bridge.mavlink.component_messages import MAVLINK_MSG_ID_COMPONENT_INFORMATION, MAVLINK_MSG_ID_COMPONENT_METADATA
+from gcs_bridge.mavlink.component_metadata import metadata_for
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.home_frame import HomeFrame
@@ -172,7 +174,13 @@ class MavlinkNode:
         modes = getattr(vehicle, "modes", None)
         if modes is not None:                   # the executor flies in NED from this home
             modes.mission.set_local_frame(HomeFrame(ctx))
-        self.ftp = FtpService(ctx)
+        # component metadata (QGC's parameter descriptions): built once per parameter set, shared by a swarm
+        metadata = metadata_for(vehicle.params.definitions())
+        self.ftp = FtpService(ctx, metadata.files)
+        self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_METADATA,
+                                       lambda now_s: metadata.component_metadata(int(now_s * 1000)))
+        self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_INFORMATION,
+                                       lambda now_s: metadata.component_information(int(now_s * 1000)))
         self.signing = Signing() if signing is None else signing
         self.setup_signing = SetupSigningService(self.signing, ctx.sysid, ctx.compid, self.texts)
         self.counters = NodeCounters()
@@ -242,7 +250,7 @@ class MavlinkNode:
         schedule are not this node's to send)."""
         times = [link.streams.deadline() for link in self.links.values() if link.shared is None]
         times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline(),
-                  self.orbit_status.deadline()]
+                  self.orbit_status.deadline(), self.ftp.deadline()]
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
@@ -265,6 +273,7 @@ class MavlinkNode:
         out.extend(self.mission.track(snapshot.mission))
         out.extend(self.mission.on_timer(now_s))
         out.extend(self.orbit_status.on_timer(now_s, snapshot))
+        out.extend(self.ftp.on_timer(now_s))
         self.counters.sent += len(out)
         return out
 
