@@ -261,7 +261,7 @@ def one_round(args, seed: int) -> dict:
         "vehicle_cpu_percent": 100.0 * (cpu_after - cpu_before) / flood_wall if flood_wall else 0.0,
         "rss_before_mb": rss_before / 1024, "rss_after_mb": rss_after / 1024,
         "drops": {k: c.get(k, 0) for k in ("bad_magic", "bad_length", "bad_crc", "unknown", "foreign", "shed",
-                                           "kernel_drops", "rejected")},
+                                           "kernel_drops", "sig_rejected")},
         "handled": c.get("in", 0),
     }
 

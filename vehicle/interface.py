@@ -12,6 +12,9 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
+from vehicle.geofence import Geofence
+from vehicle.rally import RallyPoint
+
 
 class FlightMode(enum.Enum):
     """Flight modes with PX4's custom-mode numbers: value = (main_mode, sub_mode).
@@ -26,6 +29,8 @@ class FlightMode(enum.Enum):
     HOLD = (4, 3)        # AUTO.LOITER ("Hold" in QGroundControl)
     RTL = (4, 5)         # AUTO.RTL
     LAND = (4, 6)        # AUTO.LAND
+    MISSION = (4, 4)     # AUTO.MISSION: flies the vehicle's mission (vehicle.mission_exec)
+    ORBIT = (3, 1)       # POSCTL sub mode POSCTL_ORBIT: PX4's nav state ORBIT (DO_ORBIT)
 
     @property
     def px4_custom_mode(self) -> int:
@@ -37,7 +42,7 @@ class FlightMode(enum.Enum):
         """The mode for PX4's (main, sub) numbers, or None if we do not fly it.
 
         POSCTL sub modes (orbit, slow) are read as POSCTL. AUTO with sub mode 0
-        is AUTO.MISSION in PX4's Commander; with no missions here it is None.
+        is None (PX4's Commander reads it as AUTO.MISSION; here AUTO.MISSION is sub mode 4).
         """
         if main_mode == 3:
             return cls.POSCTL
@@ -234,12 +239,70 @@ class SetMode:
 
 
 @dataclass(frozen=True, slots=True)
+class StartMission:
+    """MAV_CMD_MISSION_START: arm if needed and fly the mission in AUTO.MISSION, from
+    ``first_seq`` (None: the current item) to ``last_seq`` (None: the end)."""
+
+    first_seq: int | None = None
+    last_seq: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class SetpointCommand:
     setpoint: Setpoint | AttitudeSetpoint
 
 
+@dataclass(frozen=True, slots=True)
+class OrbitCommand:
+    """DO_ORBIT, as PX4's FlightTaskOrbit reads it; None keeps the current value.
+
+    ``radius_m``: its sign is the direction (positive clockwise seen from above).
+    ``speed_mps``: tangential speed (its sign is ignored; the radius gives the
+    direction). ``yaw_behaviour``: MAVLink's ORBIT_YAW_BEHAVIOUR. Centre in local
+    NED metres from the origin; ``down_m`` the altitude to orbit at (NED z)."""
+
+    radius_m: float | None = None
+    speed_mps: float | None = None
+    yaw_behaviour: int | None = None
+    centre_n_m: float | None = None
+    centre_e_m: float | None = None
+    down_m: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SetHome:
+    """DO_SET_HOME: home at this local NED point (None: where the vehicle is now).
+    RTL returns to home; GF_MAX_HOR_DIST/GF_MAX_VER_DIST count from it."""
+
+    position_ned_m: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class UseGeofence:
+    """The fence to enforce (local NED), from the FENCE plan."""
+
+    fence: Geofence
+
+
+@dataclass(frozen=True, slots=True)
+class UseRallyPoints:
+    """The rally points RTL may choose (local NED), from the RALLY plan."""
+
+    points: tuple[RallyPoint, ...] = ()
+
+
 Command = (Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand | ManualControl
-           | Reposition | ChangeSpeed)
+           | Reposition | ChangeSpeed | StartMission | OrbitCommand | SetHome | UseGeofence | UseRallyPoints)
+
+
+@dataclass(frozen=True, slots=True)
+class OrbitStatus:
+    """What ORBIT_EXECUTION_STATUS reports: signed radius, centre and altitude (local NED)."""
+
+    radius_m: float
+    centre_n_m: float
+    centre_e_m: float
+    down_m: float
 
 
 # ---- what comes out ----------------------------------------------------------
@@ -261,6 +324,31 @@ class Counters:
     setpoints_rejected: int = 0
     physics_steps: int = 0
     control_steps: int = 0
+
+
+class MissionState(enum.IntEnum):
+    """Same numbers as MAVLink's MISSION_STATE (MISSION_CURRENT.mission_state)."""
+
+    UNKNOWN = 0
+    NO_MISSION = 1
+    NOT_STARTED = 2
+    ACTIVE = 3
+    PAUSED = 4
+    COMPLETE = 5
+
+
+@dataclass(frozen=True, slots=True)
+class MissionProgress:
+    """The mission as a ground station sees it. ``reached``: the most recent items
+    reached (oldest first, at most vehicle.mission_exec.REACHED_KEPT), ``reached_count`` the number ever
+    reached, so a reader that saw count c sends the last (count - c) of ``reached``."""
+
+    current_seq: int = 0
+    total: int = 0
+    state: MissionState = MissionState.NO_MISSION
+    in_mission_mode: bool = False
+    reached: tuple[int, ...] = ()
+    reached_count: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -288,6 +376,9 @@ class Snapshot:
     battery: Battery
     setpoint: Setpoint | AttitudeSetpoint | None   # the active OFFBOARD setpoint, if any
     counters: Counters = field(default_factory=Counters)
+    mission: MissionProgress = field(default_factory=MissionProgress)   # AUTO.MISSION's progress
+    home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)   # DO_SET_HOME moves it from the origin
+    orbit: OrbitStatus | None = None               # while in ORBIT
 
     @property
     def time_boot_ms(self) -> int:

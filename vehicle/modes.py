@@ -25,6 +25,7 @@ import math
 from collections.abc import Callable
 
 from vehicle.control import Estimate, Reference
+from vehicle.geofence import CHECK_PERIOD_S, FenceLimits, FenceMonitor, Geofence, GeofenceAction, areas_containing
 from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, on_ground, shape_reference, wake
 from vehicle.interface import (
     Arm,
@@ -45,9 +46,19 @@ from vehicle.interface import (
     Setpoint,
     SetpointCommand,
     Severity,
+    StartMission,
     Takeoff,
+    OrbitCommand,
+    OrbitStatus,
+    SetHome,
+    UseGeofence,
+    UseRallyPoints,
 )
+from vehicle.mission_exec import MissionAction, MissionExecutor
+from vehicle.orbit import Orbit, apply_orbit, orbit_guidance
 from vehicle.params import ParameterStore, ParamValues
+from vehicle.plan import PlanStore
+from vehicle.rally import RallyPoint, RtlDestination, RtlDestinationKind, rtl_destination
 from vehicle.setpoints import (
     NedAttitude,
     NedSetpoint,
@@ -91,9 +102,11 @@ class RtlPhase(enum.Enum):
 
 
 class FlightModes:
-    def __init__(self, params: ParameterStore, on_dirty: Callable[[], None] | None = None) -> None:
+    def __init__(self, params: ParameterStore, on_dirty: Callable[[], None] | None = None,
+                 plans: PlanStore | None = None) -> None:
         """``on_dirty`` is called whenever a decision becomes due outside the watch
-        (a command, a setpoint, a parameter change): a swarm marks the vehicle."""
+        (a command, a setpoint, a parameter change, a plan change): a swarm marks
+        the vehicle. ``plans``: the vehicle's own, flown in AUTO.MISSION."""
         self.params = params
         self.armed = False
         self.mode = FlightMode.HOLD
@@ -128,8 +141,16 @@ class FlightModes:
         self._takeoff_alt_m = 0.0
         self._rtl_phase = RtlPhase.CLIMB
         self._rtl_z = 0.0
+        self._rtl_dest = RtlDestination(RtlDestinationKind.HOME, 0.0, 0.0)
+        self.home_ned_m = (0.0, 0.0, 0.0)             # DO_SET_HOME moves home from the origin
+        self.fence = FenceMonitor()
+        self._fence_pv: ParamValues | None = None
+        self.rally_points: tuple[RallyPoint, ...] = ()
+        self.orbit: Orbit | None = None
         self._initialized = False
         params.subscribe(lambda name: self._mark_dirty())
+        self.mission = MissionExecutor(PlanStore() if plans is None else plans, self.notify)
+        self.mission.plans.subscribe(lambda: None if self.mission.moving_current else self._mark_dirty())
 
     def _mark_dirty(self) -> None:
         self.dirty = True
@@ -146,6 +167,13 @@ class FlightModes:
             return self._accept_sticks(command, now)
         if isinstance(command, Reposition):
             result = self._reposition(command, now, est)
+            if not result.accepted:
+                self.commands_rejected += 1
+            return result
+        if isinstance(command, SetMode) and command.mode is FlightMode.ORBIT:
+            command = OrbitCommand()                      # PX4: FlightTaskOrbit's defaults, or the orbit kept
+        if isinstance(command, (OrbitCommand, SetHome, UseGeofence, UseRallyPoints)):
+            result = self._place_command(command, now, est)
             if not result.accepted:
                 self.commands_rejected += 1
             return result
@@ -194,8 +222,14 @@ class FlightModes:
         if isinstance(command, ReturnToLaunch):
             self._enter(FlightMode.RTL, now, est)
             return CommandResult(Result.ACCEPTED)
+        if isinstance(command, StartMission):
+            return self._start_mission(command, now, est, pv)
         if isinstance(command, SetMode):
             mode = command.mode
+            if mode is FlightMode.MISSION and mode is not self.mode:
+                reason = self.mission.start(now, est, pv, self.landed)
+                if reason:
+                    return CommandResult(Result.DENIED, reason)
             if mode is FlightMode.OFFBOARD and not self._stream_ok(now, pv):
                 return CommandResult(Result.TEMPORARILY_REJECTED,
                                      "Offboard denied: stream setpoints (> 2 Hz) before switching")
@@ -214,6 +248,29 @@ class FlightModes:
             self._cruise_mps = speed
             return CommandResult(Result.ACCEPTED)
         return CommandResult(Result.UNSUPPORTED, f"unsupported command {type(command).__name__}")
+
+    def _start_mission(self, command: StartMission, now: float, est: Estimate, pv: ParamValues) -> CommandResult:
+        """PX4's commander: MISSION_START switches to AUTO.MISSION and arms."""
+        if not self.armed and not self.landed:
+            return CommandResult(Result.TEMPORARILY_REJECTED, "Mission start denied: not landed")
+        reason = self.mission.start(now, est, pv, self.landed, command.first_seq, command.last_seq)
+        if reason:
+            return CommandResult(Result.DENIED, reason)
+        if not self.armed:
+            self._arm(now, est)
+        self._enter(FlightMode.MISSION, now, est)
+        return CommandResult(Result.ACCEPTED)
+
+    def _fly_mission(self, now: float, est: Estimate, pv: ParamValues) -> None:
+        """The mission executor's decision (AUTO.MISSION, armed), or its look at a changed plan."""
+        if self.mode is FlightMode.MISSION and self.armed:
+            action = self.mission.step(now, est, self.z_ref, pv, self.landed)
+        else:
+            action = self.mission.plan_changed(now, self.landed, pv, est)
+        if action is MissionAction.RTL:
+            self._enter(FlightMode.RTL, now, est)
+        elif action is MissionAction.HOLD:
+            self._enter(FlightMode.HOLD, now, est)
 
     def _reposition(self, rp: Reposition, now: float, est: Estimate) -> CommandResult:
         """PX4's reposition: a new hold point, reached at the given speed."""
@@ -323,10 +380,17 @@ class FlightModes:
             self._capture_hold(est)
             if self.landed:
                 self._set_z_ref(est.z)
+        if mode is FlightMode.MISSION:
+            self._capture_hold(est)
+            if self.landed:
+                self._set_z_ref(est.z)
+        elif previous is FlightMode.MISSION:
+            self.mission.pause()            # HOLD (or any mode) pauses; the current item stays
         if mode is FlightMode.RTL:
             # PX4: return at RTL_RETURN_ALT, or higher if already higher
             self._rtl_phase = RtlPhase.CLIMB
-            self._rtl_z = min(-self.params.values()["RTL_RETURN_ALT"], est.z)
+            self._rtl_z = min(self.home_ned_m[2] - self.params.values()["RTL_RETURN_ALT"], est.z)
+            self._choose_rtl_destination(est)
             self._set_yaw_ref(est.yaw)
             if self.landed:
                 self._set_z_ref(est.z)
@@ -357,7 +421,8 @@ class FlightModes:
         if self.dirty or wake(self.watch, self.guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
                               self.z_ref, battery_remaining):
             self.decide(now, est, self.z_ref, self.yaw_ref, battery_remaining)
-        ref, self.z_ref, self.yaw_ref = shape_reference(self.guidance, self.z_ref, self.yaw_ref, est.z, est.yaw, dt)
+        ref, self.z_ref, self.yaw_ref = shape_reference(self.guidance, self.z_ref, self.yaw_ref, est.z, est.yaw, dt,
+                                                        x_n_m=est.x, y_e_m=est.y)
         return ref if self.armed and self.guidance.flying else None
 
     def decide(self, now: float, est: Estimate, z_ref: float, yaw_ref: float, battery_remaining: float = 1.0) -> None:
@@ -377,9 +442,11 @@ class FlightModes:
         if self.mode in STICK_MODES and not self._sticks_ok(now, pv):
             self._stick_loss(now, est, pv)
         self._battery_failsafe(now, est, pv, battery_remaining)
+        self._geofence_check(now, est, pv)
         if self.mode is FlightMode.OFFBOARD and now - self._setpoint_time_s > pv["COM_OF_LOSS_T"]:
             self._enter(FlightMode.HOLD, now, est)
             self.notify(now, Severity.WARNING, "Failsafe: offboard lost, switching to HOLD")
+        self._fly_mission(now, est, pv)
         if self.armed:
             self._transitions(now, est)
             self.guidance = self._guidance(est, pv)
@@ -432,12 +499,14 @@ class FlightModes:
         elif self.mode is FlightMode.RTL and not self.landed:
             if self._rtl_phase is RtlPhase.CLIMB and est.z <= self._rtl_z + _RTL_CLIMB_TOL_M:
                 self._rtl_phase = RtlPhase.RETURN
-                self.notify(now, Severity.INFO, "RTL: returning home")
-            if self._rtl_phase is RtlPhase.RETURN and math.hypot(est.x, est.y) < _RTL_HOME_RADIUS_M \
-                    and math.hypot(est.vx, est.vy) < _RTL_HOME_SPEED_MPS:
+                self.notify(now, Severity.INFO, "RTL: returning home" if self._rtl_dest.kind is RtlDestinationKind.HOME
+                            else "RTL: returning to rally point")
+            dest = self._rtl_dest
+            if self._rtl_phase is RtlPhase.RETURN and math.hypot(est.x - dest.north_m, est.y - dest.east_m) \
+                    < _RTL_HOME_RADIUS_M and math.hypot(est.vx, est.vy) < _RTL_HOME_SPEED_MPS:
                 self._rtl_phase = RtlPhase.LAND
-                self._hold_n, self._hold_e = 0.0, 0.0
-                self.notify(now, Severity.INFO, "RTL: landing at home")
+                self._hold_n, self._hold_e = dest.north_m, dest.east_m
+                self.notify(now, Severity.INFO, f"RTL: landing at {dest.kind.value}")
 
     def _landed_state(self) -> LandedState:
         if self.landed:
@@ -446,11 +515,15 @@ class FlightModes:
             return LandedState.TAKEOFF
         if self.mode is FlightMode.LAND or (self.mode is FlightMode.RTL and self._rtl_phase is RtlPhase.LAND):
             return LandedState.LANDING
+        if self.mode is FlightMode.MISSION and self.mission.taking_off():
+            return LandedState.TAKEOFF
+        if self.mode is FlightMode.MISSION and self.mission.landing():
+            return LandedState.LANDING
         return LandedState.IN_AIR
 
     def _watch(self, pv: ParamValues, est: Estimate) -> Watch:
         """What calls for the next decision, given the state just decided."""
-        timers = [math.inf]
+        timers = [math.inf, self.fence.next_check_s]
         if self.mode is FlightMode.OFFBOARD:
             timers.append(self._setpoint_time_s + pv["COM_OF_LOSS_T"])
         if self.mode in STICK_MODES:
@@ -471,6 +544,9 @@ class FlightModes:
             return Watch(at_s=at_s, z_at_most_m=self._rtl_z + _RTL_CLIMB_TOL_M, **ground)
         if self.armed and self.mode is FlightMode.RTL and self._rtl_phase is RtlPhase.RETURN:
             return Watch(at_s=at_s, near_radius_m=_RTL_HOME_RADIUS_M, near_speed_mps=_RTL_HOME_SPEED_MPS, **ground)
+        if self.armed and self.mode is FlightMode.MISSION:
+            ends = self.mission.watch_fields(pv, est)
+            return Watch(at_s=min(at_s, ends.pop("at_s", math.inf)), **ends, **ground)
         return Watch(at_s=at_s, **ground)
 
     # -- guidance: what the reference does until the next decision --
@@ -483,10 +559,14 @@ class FlightModes:
                     yaw_law=YawLaw.HOLD)
         if mode is FlightMode.TAKEOFF:
             return Guidance(True, ZLaw.RAMP, -self._takeoff_alt_m, pv["MPC_TKO_SPEED"], dn, kz, **hold)
+        if mode is FlightMode.MISSION:
+            return self.mission.guidance(est, pv, self.landed, cruise)
         if self.landed and mode is not FlightMode.OFFBOARD and not (mode in STICK_MODES and self._throttle_up()):
             return Guidance(flying=False)                # idle on the ground (sticks: until throttle up)
         if mode is FlightMode.HOLD:
             return Guidance(True, ZLaw.RAMP, self._hold_z, up, dn, kz, **hold)
+        if mode is FlightMode.ORBIT and self.orbit is not None:
+            return orbit_guidance(self.orbit, pv)
         if mode in STICK_MODES:
             return self._stick_guidance(est, pv)
         land = Guidance(True, ZLaw.DESCEND, vz_mps=pv["MPC_LAND_SPEED"], **hold)
@@ -496,8 +576,8 @@ class FlightModes:
             if self._rtl_phase is RtlPhase.CLIMB:
                 return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, **hold)
             if self._rtl_phase is RtlPhase.RETURN:
-                return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, pos_n_m=0.0, pos_e_m=0.0,
-                                speed_max_mps=cruise)
+                return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, pos_n_m=self._rtl_dest.north_m,
+                                pos_e_m=self._rtl_dest.east_m, speed_max_mps=cruise)
             return land
         return self._offboard(est, pv)
 
@@ -650,3 +730,86 @@ class FlightModes:
                 self._enter(FlightMode.LAND, now, est)
             else:
                 self.notify(now, Severity.EMERGENCY, "Emergency battery level! Land now")
+
+    # -- where things are: home, the geofence, rally points, DO_ORBIT --
+
+    def _place_command(self, command: Command, now: float, est: Estimate) -> CommandResult:
+        if isinstance(command, UseGeofence):
+            self.fence.set_fence(self._valid_areas(command.fence, now, est), now)
+            return CommandResult(Result.ACCEPTED)
+        if isinstance(command, UseRallyPoints):
+            self.rally_points = tuple(command.points)
+            return CommandResult(Result.ACCEPTED)
+        if isinstance(command, SetHome):
+            home = (est.x, est.y, est.z) if command.position_ned_m is None else command.position_ned_m
+            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in home):
+                return CommandResult(Result.DENIED, "Set home rejected: position must be finite")
+            self.home_ned_m = tuple(float(v) for v in home)
+            self.fence.next_check_s = now                 # the limits count from the new home
+            return CommandResult(Result.ACCEPTED)
+        return self._orbit_command(command, now, est)
+
+    def _orbit_command(self, command: OrbitCommand, now: float, est: Estimate) -> CommandResult:
+        """PX4's commander switches to nav state ORBIT; FlightTaskOrbit takes the parameters."""
+        if not self.armed or self.landed:
+            return CommandResult(Result.TEMPORARILY_REJECTED, "Orbit rejected: not flying")
+        current = self.orbit if self.mode is FlightMode.ORBIT else None
+        orbit = apply_orbit(command, current, est.x, est.y, est.z, est.yaw, self.params.values())
+        if isinstance(orbit, str):
+            return CommandResult(Result.DENIED, orbit)
+        self.orbit = orbit
+        self._enter(FlightMode.ORBIT, now, est)
+        return CommandResult(Result.ACCEPTED)
+
+    def _valid_areas(self, fence: Geofence, now: float, est: Estimate) -> Geofence:
+        """As PX4's Geofence::_updateFence: an area home does not satisfy is discarded, and
+        so is one the vehicle would breach at once when flying with a GF_ACTION."""
+        kept = areas_containing(fence, self.home_ned_m[0], self.home_ned_m[1])
+        if kept != fence:
+            self.notify(now, Severity.CRITICAL, "Geofence invalid, doesn't contain Home position")
+        if not self.landed and int(self.params.values()["GF_ACTION"]) != GeofenceAction.NONE:
+            here = areas_containing(kept, est.x, est.y)
+            if here != kept:
+                self.notify(now, Severity.CRITICAL, "Geofence invalid, doesn't contain current vehicle position")
+            kept = here
+        return kept
+
+    @property
+    def orbit_status(self) -> OrbitStatus | None:
+        return self.orbit.status if self.mode is FlightMode.ORBIT and self.orbit is not None else None
+
+    def _choose_rtl_destination(self, est: Estimate) -> None:
+        home_n, home_e, _ = self.home_ned_m
+        self._rtl_dest = rtl_destination(est.x, est.y, home_n, home_e, self.rally_points,
+                                         int(self.params.values()["RTL_TYPE"]))
+
+    def _geofence_check(self, now: float, est: Estimate, pv: ParamValues) -> None:
+        """PX4's geofence check while armed and GF_ACTION is not 0, at most every
+        CHECK_PERIOD_S (vehicle.geofence.FenceMonitor says when next); a breach acts
+        once, when it begins, as PX4's failsafe (fromGfActParam) does."""
+        action = GeofenceAction(int(pv["GF_ACTION"]))
+        if not self.armed or action is GeofenceAction.NONE:
+            self.fence.next_check_s = math.inf
+            self.fence.breached = ()
+            self._fence_pv = None                          # check at once when armed again
+            return
+        if now < self.fence.next_check_s and pv is self._fence_pv:
+            return
+        self._fence_pv = pv
+        limits = FenceLimits(pv["GF_MAX_HOR_DIST"], pv["GF_MAX_VER_DIST"])
+        began = self.fence.check(now, est.x, est.y, est.z, limits, self.home_ned_m,
+                                 pv["MPC_XY_VEL_MAX"], max(pv["MPC_Z_VEL_MAX_UP"], pv["MPC_Z_VEL_MAX_DN"]))
+        if self.landed:
+            self.fence.next_check_s = max(self.fence.next_check_s, now + CHECK_PERIOD_S)
+        for breach in began:
+            self.notify(now, Severity.CRITICAL, breach.value)
+        if not began or self.landed or action is GeofenceAction.WARNING:
+            return
+        if action is GeofenceAction.TERMINATE:
+            self.notify(now, Severity.EMERGENCY, "Failsafe activated: flight termination")
+            self._disarm(now, "Flight termination: motors off")
+            return
+        target = {GeofenceAction.HOLD: FlightMode.HOLD, GeofenceAction.RETURN: FlightMode.RTL,
+                  GeofenceAction.LAND: FlightMode.LAND}[action]
+        self.notify(now, Severity.WARNING, f"Failsafe activated: switching to {target.name}")
+        self._enter(target, now, est)              # HOLD again stops a reposition where the vehicle is

@@ -29,6 +29,13 @@ are counted and dropped, never carried into the next datagram. The kernel's
 own drops on the socket (SO_RXQ_OVFL) are counted too; all of it reaches
 SYS_STATUS and the summary line, and nothing a peer sends raises.
 
+With MAVLink 2 signing on (:mod:`gcs_bridge.mavlink.signing`), unsigned
+frames off PX4's allow-list are rejected in the sort (the link's frame
+filter), and signed frames whose signature or timestamp fails just before
+their decode (a hash, so within the per-peer budget): none reaches a decode
+or the tlog, each is counted by reason; what is left is marked with
+pymavlink's ``get_signed()``, and every frame sent is signed.
+
 A :class:`VehicleEndpoint` is one vehicle's MAVLink side: its sans-I/O
 :class:`~gcs_bridge.mavlink.node.MavlinkNode`, its links and its place in the
 vehicle's event log. :class:`MavlinkBridge` is the runtime's Port over one or
@@ -66,6 +73,8 @@ from gcs_bridge.mavlink.intake import DropReason, DropTotals, FrameFilter, Intak
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
+from gcs_bridge.mavlink.routing import INCOMPAT_SIGNED, MAGIC_V2, SIGNATURE_LEN
+from gcs_bridge.mavlink.signing import Signing, Verdict, carries_key, checkpoint_all, mark_signed
 from gcs_bridge.mavlink.telemetry import (
     DEFAULT_HOME,
     GCS_RATES_HZ,
@@ -170,6 +179,14 @@ class LinkCounters:
     datagrams_out: int = 0   # sendto calls that succeeded (a bundle of frames each)
     send_errors: int = 0
     receive_errors: int = 0
+    # MAVLink 2 signing (gcs_bridge.mavlink.signing): frames cut out before any decode
+    unsigned_in: int = 0     # unsigned (or MAVLink 1) and not on the allow-list
+    badsig_in: int = 0       # signed with another key, or altered
+    replayed_in: int = 0     # timestamp not newer than its stream's
+
+    @property
+    def signing_rejected(self) -> int:
+        return self.unsigned_in + self.badsig_in + self.replayed_in
 
 
 class UdpLink:
@@ -181,10 +198,15 @@ class UdpLink:
         compid: int = mavlink2.MAV_COMP_ID_AUTOPILOT1,
         tlog: TlogWriter | None = None,
         wall_clock: Callable[[], float] = time.time,
+        signing: Signing | None = None,
+        link_id: int = 0,
         frame_filter: FrameFilter | None = None,
     ) -> None:
-        """``frame_filter``: the check each well-formed frame passes before it is
-        queued (intake.FrameFilter; signing's)."""
+        """``signing``: the vehicle's signing state, shared by its links (each
+        with its own ``link_id``); while it has a key, frames out are signed and
+        frames in are screened: unsigned ones in the intake's sort (the link's
+        frame filter, unless ``frame_filter`` replaces it), signatures and
+        replays before the decode (:meth:`_decode`)."""
         host, port = plan.bind
         if port in RESERVED_PORTS:
             raise ValueError(f"link {plan.name}: port {port} belongs to the ground station/API client; bind another")
@@ -200,17 +222,21 @@ class UdpLink:
         self._sock.setblocking(False)
         self.bound: Address = self._sock.getsockname()
         self.sysid = sysid
-        self.framer = Framer(sysid, compid)      # frames and sequence numbers of everything this link sends
-        self._mav = mavlink2.MAVLink(None, sysid, compid)   # pymavlink's packer, for a link that signs
+        self.signing = signing
+        self.link_id = link_id
+        # frames, sequence numbers (and signatures) of everything this link sends
+        self.framer = Framer(sysid, compid, signing=signing, link_id=link_id)
         self._decoder = mavlink2.MAVLink(None, 0, 0)        # decodes the frames the intake serves
         self._decoder.robust_parsing = True
+        if frame_filter is None and signing is not None:
+            frame_filter = self._unsigned_filter
         self.intake = Intake(sysid, frame_filter=frame_filter)
         self._buf = bytearray(MAX_DATAGRAM)                 # every datagram is read into this one buffer
         self._overflow_option = _enable_overflow_count(self._sock)
         self._kernel_drops = 0                              # the socket's drop count as last read
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self._tlog = tlog
-        self._work_clock = wall_clock
+        self._wall_clock = wall_clock
         self.counters = LinkCounters()
         self._pending: dict[Address, list[bytes]] = {}   # per address, the frames queued since the last flush
 
@@ -296,19 +322,52 @@ class UdpLink:
         out: list[tuple[Address, mavlink2.MAVLink_message]] = []
         decode, tlog = self._decoder.decode, self._tlog
         drops = self.intake.drops.counts
+        signing = self.signing if self.signing is not None and self.signing.key is not None else None
         for addr, frame in frames:
+            if signing is not None and not self._signature_holds(frame, signing):
+                drops[DropReason.REJECTED] += 1     # wrong key or replayed: before any decode or tlog write
+                continue
             try:
                 msg = decode(bytearray(frame))
             except Exception:   # passed the sort, yet pymavlink refuses it: counted, never raised
                 drops[DropReason.UNDECODABLE] += 1
                 continue
-            if tlog is not None:
-                tlog.write(frame, self._work_clock())
+            if signing is not None:
+                mark_signed(msg)                    # get_signed(): verified with the vehicle's key
+            if tlog is not None and not carries_key(msg):
+                tlog.write(frame, self._wall_clock())
             self._remember(addr)
             out.append((addr, msg))
         self.counters.frames_in += len(out)
         self.counters.bad_in = self.intake.drops.corrupted + self.intake.drops[DropReason.UNKNOWN_MESSAGE]
         return out
+
+    def _unsigned_filter(self, frame: bytes, addr: Address) -> DropReason | None:
+        """The intake's frame filter while signing has a key: an unsigned frame
+        (or MAVLink 1) not on PX4's allow-list is rejected here, in the cheap
+        stage. A signed frame passes: its signature (a hash) is checked before
+        its decode, within the per-peer budget (:meth:`_signature_holds`)."""
+        signing = self.signing
+        if signing is None or signing.key is None or (frame[0] == MAGIC_V2 and frame[2] & INCOMPAT_SIGNED):
+            return None
+        if signing.check(frame) is Verdict.ALLOWED_UNSIGNED:
+            return None
+        self.counters.unsigned_in += 1
+        return DropReason.REJECTED
+
+    def _signature_holds(self, frame: bytes, signing: Signing) -> bool:
+        """A signed frame's signature and timestamp (an unsigned one was judged
+        by :meth:`_unsigned_filter`); a reject is counted by its reason."""
+        if frame[0] != MAGIC_V2 or not frame[2] & INCOMPAT_SIGNED:
+            return True
+        verdict = signing.check(frame)
+        if verdict is Verdict.SIGNED:
+            return True
+        if verdict is Verdict.REPLAYED:
+            self.counters.replayed_in += 1
+        else:
+            self.counters.badsig_in += 1
+        return False
 
     def parse_datagram(self, data: bytes, addr: Address) -> tuple[list[mavlink2.MAVLink_message], int]:
         """Whole frames of one datagram for this system, and how many bad pieces it
@@ -346,18 +405,12 @@ class UdpLink:
     # ---- send ----------------------------------------------------------------
 
     def pack(self, msg: mavlink2.MAVLink_message) -> bytes:
-        """``msg`` as this link's next frame (framing.Framer; pymavlink's own
-        pack on a link that signs, with the same sequence numbers)."""
-        mav = self._mav
-        if mav.signing.sign_outgoing:
-            mav.seq = self.framer.seq
-            frame = msg.pack(mav)
-            self.framer.seq = (mav.seq + 1) & 0xFF
-        else:
-            frame = self.framer.frame(msg)
+        """``msg`` as this link's next frame (framing.Framer; signed while the
+        vehicle's signing has a key)."""
+        frame = self.framer.frame(msg)
         self.counters.frames_out += 1
         if self._tlog is not None:
-            self._tlog.write(frame, self._work_clock())
+            self._tlog.write(frame, self._wall_clock())
         return frame
 
     def destinations(self) -> list[Address]:
@@ -410,6 +463,9 @@ class UdpLink:
         framer, counters = self.framer, self.counters
         framer.seq = (framer.seq + count) & 0xFF
         counters.frames_out += count
+        signing = self.signing
+        if signing is not None and signing.key is not None:
+            frames = signing.sign_frames(frames, self.link_id)
         if self._tlog is None and len(frames) <= MAX_BUNDLE_BYTES:
             if self._pending:
                 self.queue_frames(frames)
@@ -427,7 +483,7 @@ class UdpLink:
         pieces = split_frames(frames)
         if self._tlog is not None:
             for piece in pieces:
-                self._tlog.write(piece, self._work_clock())
+                self._tlog.write(piece, self._wall_clock())
         for piece in pieces:
             self.queue_frames(piece)
         return True
@@ -462,11 +518,11 @@ class UdpLink:
 
 
 def split_frames(data: bytes) -> list[bytes]:
-    """Back-to-back unsigned MAVLink 2 frames -> each frame (by its length byte)."""
+    """Back-to-back MAVLink 2 frames -> each frame (by its length byte and signed flag)."""
     out = []
     i, n = 0, len(data)
     while i < n:
-        end = i + FRAME_OVERHEAD + data[i + 1]
+        end = i + FRAME_OVERHEAD + data[i + 1] + (SIGNATURE_LEN if data[i + 2] & INCOMPAT_SIGNED else 0)
         out.append(data[i:end])
         i = end
     return out
@@ -562,19 +618,24 @@ class VehicleEndpoint:
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
         shared: Mapping[str, SharedSchedule] | None = None,
+        signing: Signing | None = None,
     ) -> VehicleEndpoint:
         """Bind every planned link (closing those already open if one fails).
         ``messages``: share encoded messages with the zenoh mirror (see
         MessageCache). ``rate_cap_hz``: no stream of any link faster than this.
         ``shared``: link name -> the swarm's schedule that link follows (its
-        streams are then the batch encoder's to send; see fleet_streams)."""
+        streams are then the batch encoder's to send; see fleet_streams).
+        ``signing``: the vehicle's MAVLink 2 signing (by default none until a
+        SETUP_SIGNING, held in memory); link i of ``plans`` has link id i."""
         links: list[UdpLink] = []
+        signing = Signing() if signing is None else signing
         try:
-            for plan in plans:
-                links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog))
+            for link_id, plan in enumerate(plans):
+                links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog,
+                                     signing=signing, link_id=link_id))
             # SYS_STATUS reports what all the vehicle's links dropped before decoding
             node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared,
-                               drops=DropTotals([link.intake.drops for link in links]))
+                               signing=signing, drops=DropTotals([link.intake.drops for link in links]))
             if rate_cap_hz is not None:
                 node.cap_stream_rates(rate_cap_hz)
             return cls(vehicle, node, links, tlog=tlog)
@@ -661,6 +722,7 @@ class SwarmMember:
     ctx: TelemetryContext
     plans: tuple[LinkPlan, ...]
     messages: MessageCache | None = None
+    signing: Signing | None = None    # this vehicle's signing state (its own, even with the swarm's key)
 
     @classmethod
     def for_instance(
@@ -754,11 +816,12 @@ class MavlinkBridge:
         tlog: TlogWriter | None = None,
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
+        signing: Signing | None = None,
         work_clock: Callable[[], float] | None = time.thread_time,
     ) -> MavlinkBridge:
         """The bridge of one vehicle (``mavquad run``); see VehicleEndpoint.open."""
-        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz)],
-                   work_clock=work_clock)
+        return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz,
+                                         signing=signing)], work_clock=work_clock)
 
     @classmethod
     def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None,
@@ -786,7 +849,7 @@ class MavlinkBridge:
                 shared = {p.name: schedules[p.name].schedule for p in m.plans
                           if p.name in schedules and dict(p.rates_hz) == schedules[p.name].rates}
                 endpoints.append(VehicleEndpoint.open(m.vehicle, m.ctx, m.plans, messages=m.messages,
-                                                      rate_cap_hz=rate_cap_hz, shared=shared))
+                                                      rate_cap_hz=rate_cap_hz, shared=shared, signing=m.signing))
             streams = None
             if schedules:
                 streams = FleetStreams(members[0].vehicle.fleet, endpoints, {n: s.schedule for n, s in schedules.items()})
@@ -952,6 +1015,7 @@ class MavlinkBridge:
         self._selector.close()
         for endpoint in self.endpoints:
             endpoint.close()
+        checkpoint_all(e.node.signing for e in self.endpoints)   # the last timestamps, beside their keys
 
     def totals(self) -> dict[str, int]:
         """The counters of every vehicle and link, summed (the summary line's figures)."""
@@ -965,6 +1029,7 @@ class MavlinkBridge:
             "foreign": drops[DropReason.FOREIGN],
             "out": sum(link.counters.frames_out for link in links),
             "send_errors": sum(link.counters.send_errors for link in links),
+            "sig_rejected": sum(link.counters.signing_rejected for link in links),
             "commands": sum(n.commands.counters.received for n in nodes),
             "setpoints": sum(n.offboard.counters.accepted for n in nodes),
             "setpoints_rejected": sum(n.offboard.counters.rejected for n in nodes),
@@ -972,7 +1037,6 @@ class MavlinkBridge:
             "bad_magic": drops[DropReason.BAD_MAGIC],
             "bad_length": drops[DropReason.BAD_LENGTH],
             "bad_crc": drops[DropReason.BAD_CRC],
-            "rejected": drops[DropReason.REJECTED],
             "shed": drops[DropReason.SHED],
             "kernel_drops": drops[DropReason.KERNEL],
         }

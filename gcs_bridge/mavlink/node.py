@@ -15,6 +15,14 @@ link may instead follow a :class:`~gcs_bridge.mavlink.telemetry.SharedSchedule`
 that many vehicles share: its streams are then sent by the swarm's batch
 encoder, not by ``on_timer``, until a client changes one of its rates and the
 link continues on a copy of its own.
+
+With MAVLink 2 signing on (:mod:`gcs_bridge.mavlink.signing`) the links hand
+``handle`` only frames signed with the vehicle's key, plus PX4's unsigned
+allow-list (HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION). A message's
+pymavlink ``get_signed()`` says which: True only for a verified signature.
+``node.signing.vouches_for(msg)`` is the test a service that must trust its
+sender uses (the GCS link-loss failsafe: an unsigned HEARTBEAT never counts as
+a ground station while signing is on).
 """
 
 from __future__ import annotations
@@ -25,14 +33,21 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.commands import CommandService
+from gcs_bridge.mavlink.component_messages import MAVLINK_MSG_ID_COMPONENT_INFORMATION, MAVLINK_MSG_ID_COMPONENT_METADATA
+from gcs_bridge.mavlink.component_metadata import metadata_for
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.intake import DropCounts, DropReason, DropTotals
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
-from gcs_bridge.mavlink.flyview import FlyViewCommands
+from gcs_bridge.mavlink.home_frame import HomeFrame
+from gcs_bridge.mavlink.mission_start import MissionStartCommand
+from gcs_bridge.mavlink.flyview import FlyViewCommands, OrbitStatusStream
 from gcs_bridge.mavlink.manual import ManualControlService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.params import ParamService
+from gcs_bridge.mavlink.setup_signing import SetupSigningService
+from gcs_bridge.mavlink.signing import Signing
+from gcs_bridge.mavlink.plan_geometry import PlanGeometry
 from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, SharedSchedule, StreamScheduler, TelemetryContext
 from vehicle.interface import Event, Snapshot
 
@@ -59,10 +74,11 @@ class NodeCounters:
     unknown_messages: int = 0  # valid frames of messages this dialect does not know
     unhandled: int = 0         # known messages no service uses (their HEARTBEATs, ...)
     sent: int = 0              # messages handed out (before fan-out to peers)
+    signing_rejected: int = 0  # unsigned, wrong-key or replayed frames the links cut out (signing on)
 
     @property
     def errors(self) -> int:
-        return self.bad_frames + self.unknown_messages
+        return self.bad_frames + self.unknown_messages + self.signing_rejected
 
 
 class LinkState:
@@ -129,8 +145,10 @@ class MavlinkNode:
         messages: MessageCache | None = None,
         shared: Mapping[str, SharedSchedule] | None = None,
         drops: DropCounts | DropTotals | None = None,
+        signing: Signing | None = None,
     ) -> None:
-        """``messages``: a cache shared with the vehicle's other senders (the zenoh
+        """``signing``: the vehicle's MAVLink 2 signing state, which its links
+        share (SETUP_SIGNING changes it). ``messages``: a cache shared with the vehicle's other senders (the zenoh
         mirror), built on this same ``ctx``; by default the node has its own.
         ``shared``: per link name, a schedule shared with other vehicles (whose
         streams someone else sends; see the module docstring).
@@ -148,11 +166,26 @@ class MavlinkNode:
         self.params = ParamService(vehicle, ctx, self.texts, burst=param_burst, period_s=param_period_s)
         self.offboard = OffboardService(vehicle, ctx, self.texts)
         self.manual = ManualControlService(vehicle, ctx, self.texts)
-        self.flyview = FlyViewCommands(self.commands, ctx)
+        self.flyview = FlyViewCommands(self.commands, ctx, vehicle)
+        self.orbit_status = OrbitStatusStream(ctx)
         self.mission = MissionService(ctx, self.texts, getattr(vehicle, "plans", None))   # the vehicle's own plans
+        self.plan_geometry = PlanGeometry(vehicle, ctx, getattr(vehicle, "plans", None), self.texts)
+        self.plan_geometry.sync()              # plans the vehicle already holds
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
-        self.ftp = FtpService(ctx)
+        self.mission_start = MissionStartCommand(self.commands)
+        modes = getattr(vehicle, "modes", None)
+        if modes is not None:                   # the executor flies in NED from this home
+            modes.mission.set_local_frame(HomeFrame(ctx))
+        # component metadata (QGC's parameter descriptions): built once per parameter set, shared by a swarm
+        metadata = metadata_for(vehicle.params.definitions())
+        self.ftp = FtpService(ctx, metadata.files)
+        self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_METADATA,
+                                       lambda now_s: metadata.component_metadata(int(now_s * 1000)))
+        self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_INFORMATION,
+                                       lambda now_s: metadata.component_information(int(now_s * 1000)))
+        self.signing = Signing() if signing is None else signing
+        self.setup_signing = SetupSigningService(self.signing, ctx.sysid, ctx.compid, self.texts)
         self.counters = NodeCounters()
         self.drops = DropCounts() if drops is None else drops
 
@@ -167,16 +200,21 @@ class MavlinkNode:
         """The link layer found bytes it could not use (e.g. a truncated frame)."""
         self.counters.bad_frames += n
 
+    def note_rejected_frames(self, n: int) -> None:
+        """The links cut out frames that signing rejects (SYS_STATUS counts them as errors)."""
+        self.counters.signing_rejected += n
+
     def comm_stats(self) -> CommStats:
         return CommStats.from_counts(*self.comm_counts())
 
     def comm_counts(self) -> tuple[int, int, int, tuple[int, int, int, int]]:
-        """CommStats.from_counts's arguments: errors (corrupted or unknown, before
-        or after the decode), frames handled, everything dropped, and
+        """CommStats.from_counts's arguments: errors (corrupted, unknown or
+        rejected by signing, before or after the decode), frames handled,
+        everything dropped, and
         errors_count1..4 (bad CRC, shed by the input bound, kernel socket drops,
         rejected by the links' frame filter)."""
         c, d = self.counters, self.drops
-        errors = c.errors + d.corrupted + d[DropReason.UNKNOWN_MESSAGE]
+        errors = c.errors + d.corrupted + d[DropReason.UNKNOWN_MESSAGE] + d[DropReason.REJECTED]
         return errors, c.received, c.errors + d.dropped, (
             d[DropReason.BAD_CRC], d[DropReason.SHED], d[DropReason.KERNEL], d[DropReason.REJECTED])
 
@@ -201,10 +239,13 @@ class MavlinkNode:
             out = self.params.handle(msg, now_s, peer)
         elif kind in _MISSION_TYPES:
             out = self.mission.handle(msg, now_s, peer)
+            out += self.plan_geometry.sync()   # a fence or rally plan the vehicle must use now
         elif kind == "FILE_TRANSFER_PROTOCOL":
             out = self.ftp.handle(msg, now_s, peer)
         elif kind == "TIMESYNC":
             out = self._timesync(msg, now_s, peer)
+        elif kind == "SETUP_SIGNING":
+            out = self.setup_signing.handle(msg, now_s, peer, self.vehicle.snapshot().armed)
         else:
             self.counters.unhandled += 1
             out = []
@@ -223,7 +264,8 @@ class MavlinkNode:
         """The next instant this node's on_timer has work (streams on a shared
         schedule are not this node's to send)."""
         times = [link.streams.deadline() for link in self.links.values() if link.shared is None]
-        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline()]
+        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline(),
+                  self.orbit_status.deadline(), self.ftp.deadline()]
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
@@ -243,7 +285,10 @@ class MavlinkNode:
         out.extend(self.params.on_timer(now_s))
         out.extend(self.offboard.on_timer(now_s))
         out.extend(self.manual.on_timer(now_s))
+        out.extend(self.mission.track(snapshot.mission))
         out.extend(self.mission.on_timer(now_s))
+        out.extend(self.orbit_status.on_timer(now_s, snapshot))
+        out.extend(self.ftp.on_timer(now_s))
         self.counters.sent += len(out)
         return out
 
