@@ -25,7 +25,8 @@ import math
 from collections.abc import Callable
 
 from vehicle.control import Estimate, Reference
-from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, on_ground, shape_reference, wake
+from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, shape_reference, wake
+from vehicle.landing import TAKEOFF_DETECT_ALT_M, GroundEvent, LandingDetector
 from vehicle.interface import (
     Arm,
     Command,
@@ -58,9 +59,6 @@ from vehicle.setpoints import (
     to_ned,
 )
 
-# A vehicle on the ground (guidance.on_ground) this long has landed; one this high has taken off.
-_LANDED_TIME_S = 0.3
-TAKEOFF_DETECT_ALT_M = 0.1
 # OFFBOARD needs setpoints faster than 2 Hz: the newest must be this fresh.
 _OFFBOARD_STREAM_MAX_AGE_S = 0.5
 # Takeoff is done this close to its altitude with the reference settled; RTL's
@@ -97,7 +95,7 @@ class FlightModes:
         self.params = params
         self.armed = False
         self.mode = FlightMode.HOLD
-        self.landed = True
+        self.landing = LandingDetector()
         self.landed_state = LandedState.ON_GROUND
         self.events: list[Event] = []
         self.commands_rejected = 0
@@ -119,9 +117,6 @@ class FlightModes:
         self._sticks_time_s = -math.inf
         self._sticks_centred = (True, True, True)        # horizontal, vertical, yaw: holding
         self._setpoint_time_s = -math.inf
-        self._landed_since_s: float | None = 0.0
-        self._armed_since_s = 0.0
-        self._took_off_since_arming = False
         self._hold_n = 0.0
         self._hold_e = 0.0
         self._hold_z = 0.0
@@ -130,6 +125,11 @@ class FlightModes:
         self._rtl_z = 0.0
         self._initialized = False
         params.subscribe(lambda name: self._mark_dirty())
+
+    @property
+    def landed(self) -> bool:
+        """On the ground, as the landing detector last decided."""
+        return self.landing.landed
 
     def _mark_dirty(self) -> None:
         self.dirty = True
@@ -299,8 +299,7 @@ class FlightModes:
 
     def _arm(self, now: float, est: Estimate) -> None:
         self.armed = True
-        self._armed_since_s = now
-        self._took_off_since_arming = False
+        self.landing.on_arm(now)
         self._capture_hold(est)
         self._set_z_ref(est.z)
         self.notify(now, Severity.INFO, "Armed")
@@ -391,35 +390,14 @@ class FlightModes:
         self._z_ref_set = self._yaw_ref_set = None
 
     def _detect_landing(self, now: float, est: Estimate, pv: ParamValues) -> None:
-        if self.landed:
-            if est.z < -TAKEOFF_DETECT_ALT_M:
-                self.landed = False
-                self._landed_since_s = None
-                if self.armed:
-                    self._took_off_since_arming = True
-                    self.notify(now, Severity.INFO, "Takeoff detected")
-            elif self.armed:
-                delay = self._auto_disarm_delay_s(pv)
-                if delay >= 0.0 and now - self._auto_disarm_since_s(now) >= delay:
-                    self._disarm(now, "Disarmed by auto disarm on the ground")
-            return
-        if on_ground(est.z, est.vz):
-            if self._landed_since_s is None:
-                self._landed_since_s = now
-            if now - self._landed_since_s >= _LANDED_TIME_S:
-                self.landed = True
-                self._landed_since_s = now
-                self.notify(now, Severity.INFO, "Landing detected")
-                self._capture_hold(est)
-        else:
-            self._landed_since_s = None
-
-    def _auto_disarm_delay_s(self, pv: ParamValues) -> float:
-        return pv["COM_DISARM_LAND"] if self._took_off_since_arming else pv["COM_DISARM_PRFLT"]
-
-    def _auto_disarm_since_s(self, now: float) -> float:
-        landed_at = now if self._landed_since_s is None else self._landed_since_s
-        return max(landed_at, self._armed_since_s)
+        event = self.landing.detect(now, est.z, est.vz, self.armed, pv)
+        if event is GroundEvent.TAKEOFF and self.armed:
+            self.notify(now, Severity.INFO, "Takeoff detected")
+        elif event is GroundEvent.AUTO_DISARM:
+            self._disarm(now, "Disarmed by auto disarm on the ground")
+        elif event is GroundEvent.LANDED:
+            self.notify(now, Severity.INFO, "Landing detected")
+            self._capture_hold(est)
 
     def _transitions(self, now: float, est: Estimate) -> None:
         """The mode's own ends: takeoff reached, RTL's climb done, home reached."""
@@ -455,13 +433,10 @@ class FlightModes:
             timers.append(self._setpoint_time_s + pv["COM_OF_LOSS_T"])
         if self.mode in STICK_MODES:
             timers.append(self._sticks_time_s + pv["COM_RC_LOSS_T"])
-        if self.landed and self.armed and self._auto_disarm_delay_s(pv) >= 0.0:
-            timers.append(self._auto_disarm_since_s(math.inf) + self._auto_disarm_delay_s(pv))
-        if not self.landed and self._landed_since_s is not None:
-            timers.append(self._landed_since_s + _LANDED_TIME_S)
+        timers += self.landing.timers(self.armed, pv)
         at_s = min(timers)
         battery = dict(battery_below=self._next_battery_threshold(pv))
-        ground = dict(ground_change=not self.landed, ground_seen=self._landed_since_s is not None, **battery)
+        ground = dict(ground_change=not self.landed, ground_seen=self.landing.ground_seen, **battery)
         if self.landed:                                  # takeoff detection
             return Watch(at_s=at_s, z_at_most_m=math.nextafter(-TAKEOFF_DETECT_ALT_M, -math.inf), **ground)
         if self.armed and self.mode is FlightMode.TAKEOFF:
