@@ -47,7 +47,7 @@ from vehicle.dynamics import (
 from vehicle.events import ModeEvents
 from vehicle.plant_kernel import fleet_kernel, param_matrix
 from vehicle.guidance import Guidance, Watch, shape_reference, wake
-from vehicle.interface import Battery, Command, CommandResult, Event, Severity, Snapshot
+from vehicle.interface import Battery, Command, CommandResult, Event, InjectFailure, Severity, Snapshot
 from vehicle.mathns import ARRAY, stack
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
@@ -118,6 +118,7 @@ class Fleet(SteppedTime):
         self.motor_health = [np.ones(n) for _ in range(4)]
         self.supply_voltage_v = np.array([af.voltage_max_v for af in afs], dtype=float)
         self.consumed_mah = zeros()
+        self.battery_reading_max = np.ones(n)        # below 1: an injected wrong battery reading
         self.current_a = zeros()
         self.flying = np.zeros(n, dtype=bool)      # the controller's output drives the rotors
         self.armed = np.zeros(n, dtype=bool)
@@ -182,9 +183,9 @@ class Fleet(SteppedTime):
         est = self._estimate()
         self._control_steps += 1
         guidance = Guidance(**self._guidance)
-        remaining = remaining_fraction(self.consumed_mah, self._capacity, ARRAY)
+        remaining = np.minimum(remaining_fraction(self.consumed_mah, self._capacity, ARRAY), self.battery_reading_max)
         woke = self._dirty | wake(Watch(**self._watch), guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
-                                  self._z_ref, remaining, ARRAY)
+                                  self._z_ref, remaining, est.roll, est.pitch, ARRAY)
         if woke.any():
             self._decide(np.flatnonzero(woke), now, est, np.broadcast_to(remaining, (self.n,)))
         ref, self._z_ref, self._yaw_ref = shape_reference(guidance, self._z_ref, self._yaw_ref, est.z, est.yaw,
@@ -250,7 +251,8 @@ class Fleet(SteppedTime):
             held = (s[I.Z] >= 0.0) & (s[I.VZ] >= 0.0) & (d[I.VZ] >= 0.0)     # in_ground_contact, elementwise
             accel = [np.where(held, 0.0, a) for a in d[I.VELOCITY]]
             battery_v = battery_voltage_v(self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY)
-            remaining = remaining_fraction(self.consumed_mah, self._capacity, ARRAY)
+            remaining = np.minimum(remaining_fraction(self.consumed_mah, self._capacity, ARRAY),
+                                   self.battery_reading_max)
             rows = [*s, *accel, *v, battery_v, self.current_a, self.consumed_mah, remaining, self.thrust_n,
                     *self.torque_lu]
             self._matrix = np.array(np.broadcast_arrays(*rows))
@@ -306,7 +308,13 @@ class FleetVehicle:
 
     def submit(self, command: Command) -> CommandResult:
         """Decide a command now; its effect starts at the next control step."""
-        return self.modes.submit(command, self.fleet.time_s, self.estimate())
+        result = self.modes.submit(command, self.fleet.time_s, self.estimate())
+        if isinstance(command, InjectFailure) and result.accepted:     # the plant's explicit inputs
+            fleet, k, failures = self.fleet, self.index, self.modes.failures
+            for i, health in enumerate(failures.motor_health):
+                fleet.motor_health[i][k] = health
+            fleet.battery_reading_max[k] = failures.battery_reading_max(self.params.values())
+        return result
 
     def events_since(self, cursor: int) -> tuple[list[Event], int]:
         return self._events.since(cursor)
@@ -318,6 +326,7 @@ class FleetVehicle:
         """Failure injection: motor 1..4 stops receiving voltage."""
         check_motor_index(index)
         self.fleet.motor_health[index - 1][self.index] = 0.0
+        self.modes.failures.motor_health[index - 1] = 0.0
         self.modes.notify(self.fleet.time_s, Severity.CRITICAL, f"Motor {index} failed")
 
     def snapshot(self) -> Snapshot:

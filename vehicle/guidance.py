@@ -86,6 +86,10 @@ class Watch:
     ground_change: bool = False            # on-the-ground differs from ground_seen
     ground_seen: bool = False
     battery_below: float = -math.inf       # the battery's remaining fraction below this
+    roll_above_rad: float = math.inf       # |roll| beyond this (crash detection: a flip) ...
+    pitch_above_rad: float = math.inf      # ... or |pitch| beyond this
+    impact_speed_mps: float = math.inf     # descending faster than this ...
+    impact_lookahead_s: float = 0.0        # ... and reaching the ground within this (an impact coming)
 
 
 def on_ground(z_d_m, vz_d_mps, ns=SCALAR):
@@ -123,11 +127,13 @@ def shape_reference(g: Guidance, z_ref, yaw_ref, z_d_m, yaw_rad, dt_s: float, ns
 
 
 def wake(w: Watch, g: Guidance, now_s: float, x_n_m, y_e_m, z_d_m, vx_n_mps, vy_e_mps, vz_d_mps, z_ref,
-         battery_remaining, ns=SCALAR):
+         battery_remaining, roll_rad=0.0, pitch_rad=0.0, ns=SCALAR):
     """Whether the mode must decide again now (a bool, or one per vehicle)."""
     timer = now_s >= w.at_s
     altitude = (z_d_m <= w.z_at_most_m) & (abs(z_ref - g.z_target_m) < w.z_ref_within_m)
     near = (ns.hypot(x_n_m - g.pos_n_m, y_e_m - g.pos_e_m) < w.near_radius_m) \
         & (ns.hypot(vx_n_mps, vy_e_mps) < w.near_speed_mps)
     ground = w.ground_change & (on_ground(z_d_m, vz_d_mps, ns) != w.ground_seen)
-    return timer | altitude | near | ground | (battery_remaining < w.battery_below)
+    tilt = (abs(roll_rad) > w.roll_above_rad) | (abs(pitch_rad) > w.pitch_above_rad)
+    impact = (vz_d_mps >= w.impact_speed_mps) & (z_d_m + vz_d_mps * w.impact_lookahead_s >= 0.0)
+    return timer | altitude | near | ground | (battery_remaining < w.battery_below) | tilt | impact

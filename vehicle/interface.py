@@ -238,8 +238,53 @@ class SetpointCommand:
     setpoint: Setpoint | AttitudeSetpoint
 
 
+# -- failsafe inputs: the GCS link as the bridge judges it, injected failures --
+
+
+@dataclass(frozen=True, slots=True)
+class GcsLink:
+    """The bridge's judgement of the ground-station link (PX4's data link check):
+    ``connected`` False once no GCS heartbeat has arrived for COM_DL_LOSS_T, True
+    again at the next one. The bridge judges it because it has the clocks a peer
+    is judged by (wall time when the vehicle runs faster than real time); the
+    vehicle decides the failsafe (NAV_DLL_ACT after COM_FAIL_ACT_T)."""
+
+    connected: bool
+
+
+class FailureUnit(enum.IntEnum):
+    """What can be failed (MAVLink's FAILURE_UNIT numbers)."""
+
+    SENSOR_GPS = 4
+    SYSTEM_BATTERY = 100
+    SYSTEM_MOTOR = 101
+
+
+class FailureType(enum.IntEnum):
+    """How it fails (MAVLink's FAILURE_TYPE numbers)."""
+
+    OK = 0
+    OFF = 1
+    STUCK = 2
+    GARBAGE = 3
+    WRONG = 4
+    SLOW = 5
+    DELAYED = 6
+    INTERMITTENT = 7
+
+
+@dataclass(frozen=True, slots=True)
+class InjectFailure:
+    """MAV_CMD_INJECT_FAILURE as PX4 SITL reads it (allowed by SYS_FAILURE_EN).
+    ``instance``: 1-based (motor number, battery); 0 is every instance."""
+
+    unit: FailureUnit
+    failure: FailureType
+    instance: int = 0
+
+
 Command = (Arm | Disarm | Takeoff | Land | ReturnToLaunch | SetMode | SetpointCommand | ManualControl
-           | Reposition | ChangeSpeed)
+           | Reposition | ChangeSpeed | GcsLink | InjectFailure)
 
 
 # ---- what comes out ----------------------------------------------------------
@@ -261,6 +306,19 @@ class Counters:
     setpoints_rejected: int = 0
     physics_steps: int = 0
     control_steps: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Health:
+    """What the vehicle knows of its own health: the SYS_STATUS health bits and
+    HEARTBEAT's system_status come from this."""
+
+    gps_ok: bool = True              # False: GPS lost (injected); no position modes
+    battery_ok: bool = True          # False: the pack reads disconnected (injected)
+    motors_ok: bool = True           # False: a motor has failed (injected)
+    prearm_ok: bool = True           # every pre-arm check passes (vehicle.prearm)
+    failsafe: bool = False           # a failsafe action is in effect
+    crashed: bool = False            # a crash was detected (vehicle.crash) since arming
 
 
 @dataclass(frozen=True, slots=True)
@@ -288,6 +346,7 @@ class Snapshot:
     battery: Battery
     setpoint: Setpoint | AttitudeSetpoint | None   # the active OFFBOARD setpoint, if any
     counters: Counters = field(default_factory=Counters)
+    health: Health = field(default_factory=Health)
 
     @property
     def time_boot_ms(self) -> int:

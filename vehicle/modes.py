@@ -26,14 +26,22 @@ from collections.abc import Callable
 
 from vehicle.control import Estimate, Reference
 from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, shape_reference, wake
+from vehicle.crash import CrashDetector
+from vehicle.failsafe import DelayedAction, FailsafeAction, action_delay_s, link_loss_action
+from vehicle.failures import FailureInjector
 from vehicle.landing import TAKEOFF_DETECT_ALT_M, GroundEvent, LandingDetector
+from vehicle.prearm import POSITION_MODES, prearm_failures
 from vehicle.interface import (
     Arm,
     Command,
     CommandResult,
     Disarm,
     Event,
+    FailureType,
     FlightMode,
+    GcsLink,
+    Health,
+    InjectFailure,
     Land,
     LandedState,
     Result,
@@ -124,6 +132,15 @@ class FlightModes:
         self._rtl_phase = RtlPhase.CLIMB
         self._rtl_z = 0.0
         self._initialized = False
+        # failsafes, injected failures, crash detection, pre-arm (see the section at the end)
+        self.failures = FailureInjector()
+        self.crash = CrashDetector()
+        self.gcs_lost = False
+        self.prearm_ok = True
+        self._failsafe_flag = False
+        self._failsafe_pending: DelayedAction | None = None
+        self._descend = False                           # LAND without a position estimate (PX4's Descend)
+        self._gps_fallback_from: FlightMode | None = None
         params.subscribe(lambda name: self._mark_dirty())
 
     @property
@@ -144,6 +161,12 @@ class FlightModes:
             return self._accept_setpoint(command.setpoint, now, est)
         if isinstance(command, ManualControl):
             return self._accept_sticks(command, now)
+        if isinstance(command, (GcsLink, InjectFailure)):
+            return self._failsafe_input(command, now, est)
+        refusal = self._position_refusal(command)
+        if refusal is not None:
+            self.commands_rejected += 1
+            return refusal
         if isinstance(command, Reposition):
             result = self._reposition(command, now, est)
             if not result.accepted:
@@ -152,6 +175,8 @@ class FlightModes:
         result = self._decide(command, now, est)
         if not result.accepted:
             self.commands_rejected += 1
+        else:
+            self._operator_mode_change(command)
         return result
 
     def _decide(self, command: Command, now: float, est: Estimate) -> CommandResult:
@@ -165,6 +190,8 @@ class FlightModes:
                 return CommandResult(Result.TEMPORARILY_REJECTED, "Arming denied: no offboard setpoint stream")
             if not command.force and not self.landed:
                 return CommandResult(Result.TEMPORARILY_REJECTED, "Arming denied: not landed")
+            if not command.force and (refused := self._prearm_refusal(now)) is not None:
+                return refused
             self._arm(now, est)
             return CommandResult(Result.ACCEPTED)
         if isinstance(command, Disarm):
@@ -300,12 +327,14 @@ class FlightModes:
     def _arm(self, now: float, est: Estimate) -> None:
         self.armed = True
         self.landing.on_arm(now)
+        self.crash.on_arm()
         self._capture_hold(est)
         self._set_z_ref(est.z)
         self.notify(now, Severity.INFO, "Armed")
 
     def _disarm(self, now: float, why: str) -> None:
         self.armed = False
+        self._failsafe_pending, self._failsafe_flag = None, False
         self.notify(now, Severity.INFO, why)
 
     def _capture_hold(self, est: Estimate) -> None:
@@ -315,6 +344,7 @@ class FlightModes:
     def _enter(self, mode: FlightMode, now: float, est: Estimate) -> None:
         previous = self.mode
         self.mode = mode
+        self._descend = False
         self._reposition_mps = None
         if mode in STICK_MODES:
             self._sticks_centred = (True, True, True)    # a deflected stick moves from here
@@ -354,7 +384,7 @@ class FlightModes:
         Returns the controller's reference, or None when the rotors should idle
         (armed on the ground) or stop (disarmed)."""
         if self.dirty or wake(self.watch, self.guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
-                              self.z_ref, battery_remaining):
+                              self.z_ref, battery_remaining, est.roll, est.pitch):
             self.decide(now, est, self.z_ref, self.yaw_ref, battery_remaining)
         ref, self.z_ref, self.yaw_ref = shape_reference(self.guidance, self.z_ref, self.yaw_ref, est.z, est.yaw, dt)
         return ref if self.armed and self.guidance.flying else None
@@ -372,7 +402,10 @@ class FlightModes:
             self._set_z_ref(est.z)
             self._initialized = True
         self._refresh_offboard_holds(est)
+        was_on_ground = self.landing.ground_seen
         self._detect_landing(now, est, pv)
+        self._detect_crash(now, est, pv, touched_down=self.landing.ground_seen and not was_on_ground)
+        self._run_pending_failsafe(now, est)
         if self.mode in STICK_MODES and not self._sticks_ok(now, pv):
             self._stick_loss(now, est, pv)
         self._battery_failsafe(now, est, pv, battery_remaining)
@@ -386,6 +419,7 @@ class FlightModes:
         else:
             self.guidance = Guidance(flying=False)
             self.landed_state = LandedState.ON_GROUND if self.landed else LandedState.IN_AIR
+        self.prearm_ok = self.armed or not prearm_failures(self, pv)
         self.watch = self._watch(pv, est)
         self._z_ref_set = self._yaw_ref_set = None
 
@@ -434,8 +468,11 @@ class FlightModes:
         if self.mode in STICK_MODES:
             timers.append(self._sticks_time_s + pv["COM_RC_LOSS_T"])
         timers += self.landing.timers(self.armed, pv)
+        timers += self.crash.timers(pv)
+        if self._failsafe_pending is not None:
+            timers.append(self._failsafe_pending.due_s)
         at_s = min(timers)
-        battery = dict(battery_below=self._next_battery_threshold(pv))
+        battery = dict(battery_below=self._next_battery_threshold(pv), **self.crash.watch(self.armed, self.landed, pv))
         ground = dict(ground_change=not self.landed, ground_seen=self.landing.ground_seen, **battery)
         if self.landed:                                  # takeoff detection
             return Watch(at_s=at_s, z_at_most_m=math.nextafter(-TAKEOFF_DETECT_ALT_M, -math.inf), **ground)
@@ -466,7 +503,7 @@ class FlightModes:
             return self._stick_guidance(est, pv)
         land = Guidance(True, ZLaw.DESCEND, vz_mps=pv["MPC_LAND_SPEED"], **hold)
         if mode is FlightMode.LAND:
-            return land
+            return self._descend_guidance(pv) if self._descend else land
         if mode is FlightMode.RTL:
             if self._rtl_phase is RtlPhase.CLIMB:
                 return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, **hold)
@@ -625,3 +662,152 @@ class FlightModes:
                 self._enter(FlightMode.LAND, now, est)
             else:
                 self.notify(now, Severity.EMERGENCY, "Emergency battery level! Land now")
+
+    # -- failsafes (PX4's framework), injected failures, crash detection, pre-arm checks --
+
+    def health(self) -> Health:
+        return Health(gps_ok=self.failures.gps_ok, battery_ok=self.failures.battery_ok,
+                      motors_ok=self.failures.motors_ok, prearm_ok=self.prearm_ok, failsafe=self.failsafe_active,
+                      crashed=self.crash.crashed)
+
+    @property
+    def failsafe_active(self) -> bool:
+        """A failsafe action is in effect (HEARTBEAT says CRITICAL)."""
+        return self.armed and (self._failsafe_flag or self._gps_fallback_from is not None
+                               or self.battery_level >= BatteryLevel.CRITICAL)
+
+    def _prearm_refusal(self, now: float) -> CommandResult | None:
+        failures = prearm_failures(self, self.params.values())
+        if not failures:
+            return None
+        for reason in failures:
+            self.notify(now, Severity.CRITICAL, f"Preflight Fail: {reason}")
+        return CommandResult(Result.DENIED, f"Arming denied: {', '.join(failures)}")
+
+    def _position_refusal(self, command: Command) -> CommandResult | None:
+        """Without GPS the position modes cannot run (LAND becomes Descend)."""
+        if self.failures.gps_ok:
+            return None
+        target = (command.mode if isinstance(command, SetMode) else FlightMode.TAKEOFF if isinstance(command, Takeoff)
+                  else FlightMode.RTL if isinstance(command, ReturnToLaunch)
+                  else FlightMode.HOLD if isinstance(command, Reposition) else None)
+        if target is None or target is FlightMode.LAND or target not in POSITION_MODES:
+            return None
+        return CommandResult(Result.TEMPORARILY_REJECTED,
+                             f"Switching to {target.name} is currently not possible: GPS lost")
+
+    def _operator_mode_change(self, command: Command) -> None:
+        """An accepted mode change by the operator takes over from a failsafe (PX4)."""
+        if not isinstance(command, (SetMode, Land, ReturnToLaunch, Takeoff)):
+            return
+        self._failsafe_pending, self._failsafe_flag, self._gps_fallback_from = None, False, None
+        if self.mode is FlightMode.LAND and not self.failures.gps_ok:
+            self._descend = True
+
+    def _descend_guidance(self, pv: ParamValues) -> Guidance:
+        """PX4's Descend: level, down at MPC_LAND_SPEED, no position (none is known)."""
+        return Guidance(True, ZLaw.DESCEND, vz_mps=pv["MPC_LAND_SPEED"], roll_rad=0.0, pitch_rad=0.0,
+                        yaw_law=YawLaw.HOLD)
+
+    def _detect_crash(self, now: float, est: Estimate, pv: ParamValues, touched_down: bool) -> None:
+        crash = self.crash.detect(now, est, self.armed, touched_down, pv)
+        if crash is None:
+            return
+        self.notify(now, Severity.EMERGENCY, crash.text)
+        if self.armed:
+            self._disarm(now, "Disarmed: crash detected")
+
+    def _failsafe_input(self, command: GcsLink | InjectFailure, now: float, est: Estimate) -> CommandResult:
+        pv = self.params.values()
+        if isinstance(command, GcsLink):
+            self._gcs_link(command.connected, now, est, pv)
+            return CommandResult(Result.ACCEPTED)
+        refusal = self.failures.refusal(command, pv)
+        if refusal is not None:
+            self.commands_rejected += 1
+            return refusal
+        gps_was_ok = self.failures.gps_ok
+        severity = Severity.INFO if command.failure is FailureType.OK else Severity.CRITICAL
+        for text in self.failures.apply(command):
+            self.notify(now, severity, text)
+        if self.failures.gps_ok != gps_was_ok:
+            self._gps_changed(now, est)
+        return CommandResult(Result.ACCEPTED)
+
+    def _gcs_link(self, connected: bool, now: float, est: Estimate, pv: ParamValues) -> None:
+        """PX4's data link check and NAV_DLL_ACT (ignored disarmed, landed and in LAND)."""
+        if connected:
+            if self.gcs_lost:
+                self.notify(now, Severity.INFO, "Data link regained")
+            self.gcs_lost = False
+            return
+        if self.gcs_lost:
+            return
+        self.gcs_lost = True
+        self.notify(now, Severity.WARNING, "Connection to ground station lost")
+        if self.armed and not self.landed and self.mode is not FlightMode.LAND:
+            self._failsafe(link_loss_action(pv["NAV_DLL_ACT"]), "GCS connection lost", now, est, pv)
+
+    def _failsafe(self, action: FailsafeAction, cause: str, now: float, est: Estimate, pv: ParamValues) -> None:
+        if action is FailsafeAction.NONE:
+            return
+        if action in (FailsafeAction.DISARM, FailsafeAction.TERMINATE):
+            what = "lockdown" if action is FailsafeAction.DISARM else "flight termination"
+            self.notify(now, Severity.EMERGENCY, f"Failsafe activated: {cause}, {what}")
+            self._disarm(now, "Disarmed by failsafe")
+            return
+        if not self.failures.gps_ok:                      # no position: HOLD, RTL and LAND cannot run
+            action = FailsafeAction.DESCEND
+        if self.mode is action.mode and not (action is FailsafeAction.DESCEND and not self._descend):
+            self.notify(now, Severity.WARNING, f"{cause}: already in {self.mode.name}")
+            return
+        self._failsafe_flag = True
+        delay = action_delay_s(action, pv) if self.failures.gps_ok else 0.0
+        if delay > 0.0:
+            self.notify(now, Severity.CRITICAL, f"Failsafe activated: entering Hold for {delay:.0f} seconds")
+            if self.mode is not FlightMode.HOLD:
+                self._enter(FlightMode.HOLD, now, est)
+            self._failsafe_pending = DelayedAction(action, cause, now + delay)
+            return
+        self._take_failsafe_action(action, now, est)
+
+    def _take_failsafe_action(self, action: FailsafeAction, now: float, est: Estimate) -> None:
+        target = action.mode
+        assert target is not None
+        name = "Descend" if action is FailsafeAction.DESCEND else target.name
+        self.notify(now, Severity.CRITICAL, f"Failsafe activated: switching to {name}")
+        self._enter(target, now, est)
+        self._descend = action is FailsafeAction.DESCEND
+
+    def _run_pending_failsafe(self, now: float, est: Estimate) -> None:
+        pending = self._failsafe_pending
+        if pending is None or now < pending.due_s:
+            return
+        self._failsafe_pending = None
+        if self.armed and not self.landed:
+            self._take_failsafe_action(pending.action, now, est)
+
+    def _gps_changed(self, now: float, est: Estimate) -> None:
+        """PX4's mode fallback without a position: POSCTL -> ALTCTL, the rest -> Descend;
+        back to the mode the operator chose when the position returns."""
+        flying = self.armed and not self.landed
+        if not self.failures.gps_ok:
+            if not flying or self.mode is FlightMode.ALTCTL:
+                return
+            self._gps_fallback_from = self.mode
+            self._failsafe_pending = None
+            if self.mode is FlightMode.POSCTL and self._sticks_ok(now, self.params.values()):
+                self.notify(now, Severity.CRITICAL, "Failsafe activated: Autopilot disengaged, switching to ALTCTL")
+                self._enter(FlightMode.ALTCTL, now, est)
+            else:
+                self.notify(now, Severity.CRITICAL, "Failsafe activated: Autopilot disengaged, switching to Descend")
+                self._enter(FlightMode.LAND, now, est)
+                self._descend = True
+            return
+        previous, self._gps_fallback_from = self._gps_fallback_from, None
+        if previous is None or not flying:
+            return
+        if previous is FlightMode.OFFBOARD and not self._stream_ok(now, self.params.values()):
+            previous = FlightMode.HOLD
+        self.notify(now, Severity.INFO, f"Position regained: back to {previous.name}")
+        self._enter(previous, now, est)

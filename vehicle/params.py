@@ -83,6 +83,17 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("MPC_HOLD_DZ", 0.1, 0.0, 1.0, "", "stick deadzone: inside it a stick is centred"),
     ParamDef("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "disarm this long after landing (-1: never)"),
     ParamDef("COM_DISARM_PRFLT", 10.0, -1.0, 60.0, "s", "disarm if armed on the ground without takeoff (-1: never)"),
+    # -- GCS link loss, failure injection, failure detection, pre-arm (PX4's names, defaults, units) --
+    ParamDef("NAV_DLL_ACT", 0.0, 0.0, 6.0, "", "on GCS link loss: 0 disabled, 1 hold, 2 return, 3 land, 5 terminate, 6 disarm", integer=True),
+    ParamDef("COM_DL_LOSS_T", 10.0, 5.0, 300.0, "s", "no GCS heartbeat this long (wall time when faster than real time): link lost"),
+    ParamDef("COM_FAIL_ACT_T", 5.0, 0.0, 25.0, "s", "hold this long before a failsafe's return or land (0: at once)"),
+    ParamDef("SYS_FAILURE_EN", 0.0, 0.0, 1.0, "", "allow MAV_CMD_INJECT_FAILURE (failure injection)", integer=True),
+    ParamDef("FD_FAIL_R", 60.0, 60.0, 180.0, "deg", "roll beyond this is an attitude failure (crash: disarm)", integer=True),
+    ParamDef("FD_FAIL_P", 60.0, 60.0, 180.0, "deg", "pitch beyond this is an attitude failure (crash: disarm)", integer=True),
+    ParamDef("FD_FAIL_R_TTRI", 0.3, 0.02, 5.0, "s", "roll beyond FD_FAIL_R this long triggers the failure"),
+    ParamDef("FD_FAIL_P_TTRI", 0.3, 0.02, 5.0, "s", "pitch beyond FD_FAIL_P this long triggers the failure"),
+    ParamDef("MQ_IMPACT_SPD", 3.0, 0.5, 50.0, "m/s", "hitting the ground faster than this is a crash (disarm)"),
+    ParamDef("COM_ARM_WO_GPS", 1.0, 0.0, 2.0, "", "arming without GPS: 0 denied, 1 allowed with a warning, 2 allowed", integer=True),
 )
 
 _BY_NAME = {p.name: p for p in PARAMS}

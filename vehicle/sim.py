@@ -17,7 +17,8 @@ from vehicle.battery import battery_current_a, battery_voltage_v, remaining_frac
 from vehicle.control import Controller, ControlOutput, Gains
 from vehicle.dynamics import PlantIndex, PlantInputs, PlantState, euler_from_quaternion, quaternion_from_euler
 from vehicle.events import EVENT_LOG_LEN, ModeEvents  # noqa: F401  (EVENT_LOG_LEN: for readers)
-from vehicle.interface import Battery, Command, CommandResult, Counters, Event, FlightMode, Severity, Snapshot
+from vehicle.interface import (Battery, Command, CommandResult, Counters, Event, FlightMode, InjectFailure, Severity,
+                                Snapshot)
 from vehicle.modes import FlightModes
 from vehicle.params import ParameterStore, ParamValues
 from vehicle.plan import PlanStore
@@ -109,7 +110,10 @@ class Vehicle(SteppedTime):
 
     def submit(self, command: Command) -> CommandResult:
         """Decide a command now; its effect starts at the next control step."""
-        return self.modes.submit(command, self.time_s, self.plant.estimate())
+        result = self.modes.submit(command, self.time_s, self.plant.estimate())
+        if isinstance(command, InjectFailure) and result.accepted:
+            self.motor_health = list(self.modes.failures.motor_health)    # the plant's explicit input
+        return result
 
     def events_since(self, cursor: int) -> tuple[list[Event], int]:
         """Events numbered ``cursor`` and later, and the cursor to pass next time.
@@ -125,6 +129,7 @@ class Vehicle(SteppedTime):
         """Failure injection: motor 1..4 stops receiving voltage."""
         check_motor_index(index)
         self.motor_health[index - 1] = 0.0
+        self.modes.failures.motor_health[index - 1] = 0.0
         self.modes.notify(self.time_s, Severity.CRITICAL, f"Motor {index} failed")
 
     def step(self) -> None:
@@ -149,8 +154,7 @@ class Vehicle(SteppedTime):
             self._gains = Gains.from_params(pv)
             self._gains_for = pv
         est = self.plant.estimate()
-        ref = self.modes.update(self.time_s, est, self.control_dt_s,
-                                remaining_fraction(self._consumed_mah, self.airframe.capacity_mah))
+        ref = self.modes.update(self.time_s, est, self.control_dt_s, self._battery_remaining(pv))
         self._control_steps += 1
         af = self.airframe
         if not self.modes.armed:
@@ -174,6 +178,11 @@ class Vehicle(SteppedTime):
         self._consumed_mah += self._current_a * self.control_dt_s / 3.6
         self.supply_voltage_v = min(af.voltage_max_v, self._battery_voltage())
 
+    def _battery_remaining(self, pv: ParamValues) -> float:
+        """What the battery reports: the model's charge, or an injected wrong reading."""
+        return min(remaining_fraction(self._consumed_mah, self.airframe.capacity_mah),
+                   self.modes.failures.battery_reading_max(pv))
+
     def _battery_voltage(self) -> float:
         af = self.airframe
         return battery_voltage_v(self._consumed_mah, self._current_a, af.cells, af.capacity_mah)
@@ -184,7 +193,7 @@ class Vehicle(SteppedTime):
         out = self._output
         af = self.airframe
         battery = Battery(self._battery_voltage(), self._current_a, self._consumed_mah,
-                          remaining_fraction(self._consumed_mah, af.capacity_mah))
+                          self._battery_remaining(self.params.values()))
         snap = build_snapshot(
             self.time_s, self.plant.state, self.plant.acceleration_ned(), self._voltages, af,
             thrust_n=0.0 if out is None else out.u1_n,
@@ -244,4 +253,5 @@ def build_snapshot(time_s: float, state, acceleration_ned_mps2, voltages_v, af: 
         battery=battery,
         setpoint=modes.active_setpoint if modes.mode is FlightMode.OFFBOARD else None,
         counters=Counters(modes.commands_rejected, modes.setpoints_rejected, steps, control_steps),
+        health=modes.health(),
     )
