@@ -15,6 +15,7 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from vehicle.battery import BatteryPack
 from vehicle.motor import steady_speed_radps, steady_voltage_v
 
 DEFAULT_AIRFRAME_PATH = Path(__file__).with_name("airframes") / "paper_table1.toml"
@@ -54,8 +55,17 @@ class Airframe:
     # [battery]
     capacity_mah: float
     cells: float
+    cell_empty_v: float
+    cell_full_v: float
+    internal_resistance_ohm: float
+    avionics_current_a: float
 
     # ---- derived quantities (one place, so no caller re-derives them) ----
+
+    @property
+    def battery_pack(self) -> BatteryPack:
+        return BatteryPack(self.cells, self.capacity_mah, self.cell_empty_v, self.cell_full_v,
+                           self.internal_resistance_ohm, self.avionics_current_a)
 
     @property
     def weight_n(self) -> float:
@@ -133,7 +143,9 @@ _SECTIONS: dict[str, dict[str, str]] = {
         "c_y_n_per_mps2": "c_y_n_per_mps2",
         "c_z_n_per_mps2": "c_z_n_per_mps2",
     },
-    "battery": {"capacity_mah": "capacity_mah", "cells": "cells"},
+    "battery": {"capacity_mah": "capacity_mah", "cells": "cells", "cell_empty_v": "cell_empty_v",
+                "cell_full_v": "cell_full_v", "internal_resistance_ohm": "internal_resistance_ohm",
+                "avionics_current_a": "avionics_current_a"},
 }
 # Zero is a legal value only for these (no body drag is a valid airframe).
 _MAY_BE_ZERO = {"c_x_n_per_mps2", "c_y_n_per_mps2", "c_z_n_per_mps2", "speed_idle_radps"}
@@ -176,6 +188,8 @@ def load_airframe(path: str | Path = DEFAULT_AIRFRAME_PATH) -> Airframe:
     airframe = Airframe(**values)
     if airframe.gear_efficiency > 1.0:
         raise AirframeError(f"{path}: parameter motor.gear_efficiency must be <= 1, got {airframe.gear_efficiency}")
+    if airframe.cell_full_v <= airframe.cell_empty_v:
+        raise AirframeError(f"{path}: parameter battery.cell_full_v must be above battery.cell_empty_v")
     if airframe.speed_idle_radps >= airframe.rotor_speed_max_radps:
         raise AirframeError(f"{path}: parameter motor.speed_idle_radps must be below the maximum rotor speed")
     if airframe.thrust_max_n <= airframe.weight_n:

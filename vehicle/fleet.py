@@ -32,7 +32,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from vehicle.airframe import DEFAULT_AIRFRAME, Airframe
-from vehicle.battery import battery_current_a, battery_voltage_v, remaining_fraction
+from vehicle.battery import BatteryPack, battery_current_a, battery_voltage_v, remaining_fraction
 from vehicle.control import ControlConstants, Estimate, Gains, control_step, esc_voltage
 from vehicle.dynamics import (
     PlantIndex,
@@ -108,10 +108,11 @@ class Fleet(SteppedTime):
         self._gear = _column([af.gear_ratio for af in afs])
         self._idle = _column([af.speed_idle_radps for af in afs])
         self._voltage_max = _column([af.voltage_max_v for af in afs])
-        self._cells = _column([af.cells for af in afs])
         self._capacity = _column([af.capacity_mah for af in afs])
         self._km = _column([af.k_m_v_s_per_rad for af in afs])
         self._resistance = _column([af.resistance_ohm for af in afs])
+        self._pack = BatteryPack(*(_column([getattr(af.battery_pack, f) for af in afs])
+                                   for f in BatteryPack.__dataclass_fields__))
         # -- per control step, explicit inputs and outputs of the actuator stage
         zeros = lambda: np.zeros(n)  # noqa: E731
         self.voltages = [zeros() for _ in range(4)]
@@ -202,12 +203,12 @@ class Fleet(SteppedTime):
         self.thrust_n = where(flying, out.u1_n, 0.0)
         self.torque_lu = [where(flying, u, 0.0) for u in (out.u2_n, out.u3_n, out.u4_nm)]
         # the battery under this load; the ESC cannot give the motors more than it has
-        v_batt = battery_voltage_v(self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY)
+        v_batt = battery_voltage_v(self.consumed_mah, self.current_a, self._pack, ARRAY)
         self.current_a = battery_current_a(self.voltages, self.state[PlantIndex.MOTOR_SPEEDS], self._km,
-                                           self._resistance, v_batt, ARRAY)
+                                           self._resistance, v_batt, self._pack.avionics_current_a, ARRAY)
         self.consumed_mah = self.consumed_mah + self.current_a * self.control_dt_s / 3.6
         self.supply_voltage_v = np.minimum(self._voltage_max, battery_voltage_v(
-            self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY))
+            self.consumed_mah, self.current_a, self._pack, ARRAY))
 
     def _decide(self, woke: np.ndarray, now: float, est: Estimate, remaining: np.ndarray) -> None:
         """The modes of the vehicles that woke decide; their decisions go into the arrays."""
@@ -250,7 +251,7 @@ class Fleet(SteppedTime):
             I = PlantIndex
             held = (s[I.Z] >= 0.0) & (s[I.VZ] >= 0.0) & (d[I.VZ] >= 0.0)     # in_ground_contact, elementwise
             accel = [np.where(held, 0.0, a) for a in d[I.VELOCITY]]
-            battery_v = battery_voltage_v(self.consumed_mah, self.current_a, self._cells, self._capacity, ARRAY)
+            battery_v = battery_voltage_v(self.consumed_mah, self.current_a, self._pack, ARRAY)
             remaining = np.minimum(remaining_fraction(self.consumed_mah, self._capacity, ARRAY),
                                    self.battery_reading_max)
             rows = [*s, *accel, *v, battery_v, self.current_a, self.consumed_mah, remaining, self.thrust_n,

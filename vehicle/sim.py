@@ -172,9 +172,10 @@ class Vehicle(SteppedTime):
                                     motor_health=self.motor_health)[:4]
         self._inputs = None
         # the battery under this load; the ESC cannot give the motors more than it has
-        v_batt = battery_voltage_v(self._consumed_mah, self._current_a, af.cells, af.capacity_mah)
+        v_batt = battery_voltage_v(self._consumed_mah, self._current_a, af.battery_pack)
         self._current_a = battery_current_a(self._voltages, self.plant.state[PlantIndex.MOTOR_SPEEDS],
-                                            af.k_m_v_s_per_rad, af.resistance_ohm, v_batt)
+                                            af.k_m_v_s_per_rad, af.resistance_ohm, v_batt,
+                                            af.avionics_current_a)
         self._consumed_mah += self._current_a * self.control_dt_s / 3.6
         self.supply_voltage_v = min(af.voltage_max_v, self._battery_voltage())
 
@@ -185,7 +186,7 @@ class Vehicle(SteppedTime):
 
     def _battery_voltage(self) -> float:
         af = self.airframe
-        return battery_voltage_v(self._consumed_mah, self._current_a, af.cells, af.capacity_mah)
+        return battery_voltage_v(self._consumed_mah, self._current_a, af.battery_pack)
 
     def snapshot(self) -> Snapshot:
         if self._snapshot is not None and self._snapshot_step == self._steps:
