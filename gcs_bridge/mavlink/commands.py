@@ -23,6 +23,9 @@ MAVLink fixes by convention are interpreted here:
   commander; TEMPORARILY_REJECTED while armed, as PX4. Read applies the file
   at once (FAILED with the reason if it cannot be used; nothing changes then);
   write is ACCEPTED and done off the loop, as PX4 does it on its worker thread.
+* 420 INJECT_FAILURE: param1 failure unit, param2 failure type, param3
+  instance, as PX4 SITL reads them; the vehicle decides (DENIED unless
+  SYS_FAILURE_EN is 1, UNSUPPORTED for a unit or type it cannot fail).
 * 512 REQUEST_MESSAGE, 520 REQUEST_AUTOPILOT_CAPABILITIES, 511
   SET_MESSAGE_INTERVAL, 510 GET_MESSAGE_INTERVAL: answered from the link's
   stream table and the telemetry encoders.
@@ -44,7 +47,10 @@ from vehicle.interface import (
     Command,
     CommandResult,
     Disarm,
+    FailureType,
+    FailureUnit,
     FlightMode,
+    InjectFailure,
     Land,
     Result,
     ReturnToLaunch,
@@ -154,6 +160,7 @@ class CommandService:
             mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_message_interval,
             mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_message_interval,
             mavlink2.MAV_CMD_PREFLIGHT_STORAGE: self._preflight_storage,
+            mavlink2.MAV_CMD_INJECT_FAILURE: self._inject_failure,
         }
 
     def register(self, command: int, handler: Callable[[CommandArgs, float, Hashable, LinkStreams],
@@ -281,6 +288,15 @@ class CommandService:
             out, result = self._submit(SetMode(mode), f"Switch to {mode.name}")
         out.append(Outgoing(self._ack(msg, mavlink2.MAV_CMD_DO_SET_MODE, result.result), sender))
         return out
+
+    def _inject_failure(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
+        unit, kind, instance = (_int_param(args.p(n)) for n in (1, 2, 3))
+        if unit not in FailureUnit._value2member_map_ or kind not in FailureType._value2member_map_:
+            reason = f"Failure injection: unit {args.p(1):g} type {args.p(2):g} is not supported"
+            return self.submit_refusal(reason, Result.UNSUPPORTED)
+        if instance is None or instance < 0:
+            return self.submit_refusal(f"Failure injection: instance {args.p(3):g} is not a number >= 0")
+        return self._submit(InjectFailure(FailureUnit(unit), FailureType(kind), instance), "Failure injection")
 
     def _preflight_storage(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
         if self._vehicle.snapshot().armed:

@@ -147,13 +147,21 @@ def base_mode(snap, ns):
     return BASE_MODE_FLAGS | ns.mode_flags(snap.mode) | ns.where(snap.armed, mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0)
 
 
+def system_status(snap, ns):
+    """PX4's HEARTBEAT system_status: EMERGENCY after a crash, CRITICAL while a
+    failsafe is in effect, else ACTIVE armed and STANDBY disarmed."""
+    h = snap.health
+    armed = ns.where(snap.armed, mavlink2.MAV_STATE_ACTIVE, mavlink2.MAV_STATE_STANDBY)
+    return ns.where(h.crashed, mavlink2.MAV_STATE_EMERGENCY, ns.where(h.failsafe, mavlink2.MAV_STATE_CRITICAL, armed))
+
+
 def heartbeat(snap, ctx, ns) -> tuple:
     return (
         mavlink2.MAV_TYPE_QUADROTOR,                  # type
         mavlink2.MAV_AUTOPILOT_PX4,                   # autopilot
         base_mode(snap, ns),                          # base_mode
         ns.custom_mode(snap.mode),                    # custom_mode
-        ns.where(snap.armed, mavlink2.MAV_STATE_ACTIVE, mavlink2.MAV_STATE_STANDBY),   # system_status
+        system_status(snap, ns),                      # system_status
         3,                                            # mavlink_version
     )
 
@@ -213,12 +221,12 @@ def gps_raw_int(snap, ctx, ns) -> tuple:
     ground_speed = ns.hypot(vx, vy)
     return (
         snap.time_usec,
-        mavlink2.GPS_FIX_TYPE_3D_FIX,                                 # fix_type
+        ns.where(snap.health.gps_ok, mavlink2.GPS_FIX_TYPE_3D_FIX, mavlink2.GPS_FIX_TYPE_NO_FIX),   # fix_type
         e7(lat, ns), e7(lon, ns), alt_mm,                             # lat, lon, alt
         GPS_HDOP_X100, GPS_HDOP_X100,                                 # eph, epv
         ns.clamp_int(ground_speed * 100.0, 0, UINT16_MAX - 1),        # vel
         ns.where(ground_speed > GPS_COG_MIN_SPEED_MPS, heading_cdeg(ns.atan2(vy, vx), ns), UINT16_MAX),  # cog
-        GPS_SATELLITES,                                               # satellites_visible
+        ns.where(snap.health.gps_ok, GPS_SATELLITES, 0),             # satellites_visible
         alt_mm,                        # alt_ellipsoid: no geoid model, ellipsoid height = AMSL
         GPS_H_ACC_MM, GPS_V_ACC_MM, GPS_VEL_ACC_MMPS,                 # h_acc, v_acc, vel_acc
         0,                                                            # hdg_acc
@@ -278,11 +286,22 @@ SENSORS_PRESENT = (
 )
 
 
+def sensors_health(snap, ns):
+    """SENSORS_PRESENT less what has failed: GPS, battery, motors, the pre-arm checks
+    (the bits QGroundControl's health panel and MAVSDK's health flags read)."""
+    h = snap.health
+    failed = (ns.where(h.gps_ok, 0, mavlink2.MAV_SYS_STATUS_SENSOR_GPS)
+              | ns.where(h.battery_ok, 0, mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY)
+              | ns.where(h.motors_ok, 0, mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+              | ns.where(h.prearm_ok, 0, mavlink2.MAV_SYS_STATUS_PREARM_CHECK))
+    return SENSORS_PRESENT & ~failed
+
+
 def sys_status(snap, ctx, ns) -> tuple:
     """``ctx.comm``: the sending node's link health (its CommStats)."""
     b = snap.battery
     return (
-        SENSORS_PRESENT, SENSORS_PRESENT, SENSORS_PRESENT,            # present, enabled, health
+        SENSORS_PRESENT, SENSORS_PRESENT, ns.integer(sensors_health(snap, ns)),   # present, enabled, health
         0,                                                            # load
         ns.clamp_int(b.voltage_v * 1000.0, 0, UINT16_MAX - 1),        # voltage_battery
         ns.clamp_int(b.current_a * 100.0, -1, INT16_MAX),             # current_battery

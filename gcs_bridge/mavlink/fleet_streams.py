@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
@@ -45,7 +45,7 @@ from gcs_bridge.mavlink.fields import ARRAY_FIELDS, FIELDS, MESSAGE_CLASSES, MOD
 from gcs_bridge.mavlink.geodesy import MapReference
 from gcs_bridge.mavlink.telemetry import SharedSchedule
 from vehicle.dynamics import PlantIndex, euler_from_quaternion
-from vehicle.interface import FlightMode, boot_ms
+from vehicle.interface import FlightMode, Health, boot_ms
 from vehicle.mathns import ARRAY, stack
 
 if TYPE_CHECKING:
@@ -74,6 +74,22 @@ class BatteryColumns:
     current_a: Any
     consumed_mah: Any
     remaining: Any
+
+
+@dataclass(frozen=True, slots=True)
+class HealthColumns:
+    """The vehicles' Health (vehicle.interface.Health), a bool array per field."""
+
+    gps_ok: np.ndarray
+    battery_ok: np.ndarray
+    motors_ok: np.ndarray
+    prearm_ok: np.ndarray
+    failsafe: np.ndarray
+    crashed: np.ndarray
+
+
+_HEALTH_FIELDS = tuple(f.name for f in fields(HealthColumns))
+assert _HEALTH_FIELDS == tuple(f.name for f in fields(Health))
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,6 +173,13 @@ class FleetColumns:
     @cached_property
     def landed_state(self) -> np.ndarray:
         return np.fromiter((int(m.landed_state) for m in self._modes), np.int64, len(self._modes))
+
+    @cached_property
+    def health(self) -> HealthColumns:
+        """Each vehicle's Health (the modes' health()), one bool array per field."""
+        healths = [m.health() for m in self._modes]
+        n = len(healths)
+        return HealthColumns(*(np.fromiter((getattr(h, f) for h in healths), bool, n) for f in _HEALTH_FIELDS))
 
 
 class ContextColumns:

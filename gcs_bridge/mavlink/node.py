@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.ftp import FtpService
+from gcs_bridge.mavlink.gcs_link import GcsLinkMonitor
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.flyview import FlyViewCommands
 from gcs_bridge.mavlink.manual import ManualControlService
@@ -150,6 +151,7 @@ class MavlinkNode:
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
         self.ftp = FtpService(ctx)
+        self.gcs_link = GcsLinkMonitor(vehicle)
         self.counters = NodeCounters()
 
     def cap_stream_rates(self, max_hz: float, now_s: float = 0.0) -> None:
@@ -189,6 +191,8 @@ class MavlinkNode:
             out = self.mission.handle(msg, now_s, peer)
         elif kind == "FILE_TRANSFER_PROTOCOL":
             out = self.ftp.handle(msg, now_s, peer)
+        elif kind == "HEARTBEAT":
+            out = self.gcs_link.handle(msg, now_s, peer)
         elif kind == "TIMESYNC":
             out = self._timesync(msg, now_s, peer)
         else:
@@ -210,6 +214,7 @@ class MavlinkNode:
         schedule are not this node's to send)."""
         times = [link.streams.deadline() for link in self.links.values() if link.shared is None]
         times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline()]
+        times.append(self.gcs_link.deadline())
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
@@ -230,6 +235,7 @@ class MavlinkNode:
         out.extend(self.offboard.on_timer(now_s))
         out.extend(self.manual.on_timer(now_s))
         out.extend(self.mission.on_timer(now_s))
+        out.extend(self.gcs_link.on_timer(now_s))
         self.counters.sent += len(out)
         return out
 
