@@ -118,3 +118,37 @@ def test_gps_lost_fails_the_prearm_check_and_in_flight_descends(mavquad_vehicle)
         c.wait_type("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_ON_GROUND)
     finally:
         c.close()
+
+
+def test_mavsdk_failure_plugin_injects_gps_loss_and_sees_the_health_and_the_arming_refusal(mavquad_vehicle):
+    """MAVSDK 4.1's Failure plugin (QGC and MAVSDK users' way in): inject, read the
+    health it derives from SYS_STATUS, and have the arming refused. Instance 8."""
+    import asyncio
+
+    import pytest
+    mavsdk = pytest.importorskip("mavsdk")
+    from mavsdk.asyncio import Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+    from mavsdk.asyncio.plugins.failure import FailureAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.plugins.failure.failure import FailureType, FailureUnit
+    from test_mavsdk import discover, first
+
+    v = mavquad_vehicle(8, speed=3, extra=["--param", "SYS_FAILURE_EN=1"])
+
+    async def flow() -> None:
+        cfg = Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION)
+        async with Mavsdk(cfg) as m:
+            system = await discover(m, v.api_destination)
+            tel, act, fail = TelemetryAsync(system), ActionAsync(system), FailureAsync(system)
+            await first(tel.subscribe_health(), lambda h: h.is_armable, 10, "armable")
+            await fail.inject(FailureUnit.SENSOR_GPS, FailureType.OFF, 0)
+            health = await first(tel.subscribe_health(), lambda h: not h.is_global_position_ok, 10, "GPS not ok")
+            assert not health.is_armable
+            with pytest.raises(ActionError) as refused:
+                await act.arm()
+            assert refused.value.result.name == "COMMAND_DENIED", refused.value.result
+            await fail.inject(FailureUnit.SENSOR_GPS, FailureType.OK, 0)
+            await first(tel.subscribe_health(), lambda h: h.is_armable and h.is_global_position_ok, 10, "healthy")
+
+    asyncio.run(asyncio.wait_for(flow(), 90))

@@ -26,21 +26,17 @@ from collections.abc import Callable
 
 from vehicle.control import Estimate, Reference
 from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, shape_reference, wake
-from vehicle.crash import CrashDetector
-from vehicle.failsafe import DelayedAction, FailsafeAction, action_delay_s, link_loss_action
-from vehicle.failures import FailureInjector
+from vehicle.failsafe import FailsafeModes
 from vehicle.landing import TAKEOFF_DETECT_ALT_M, GroundEvent, LandingDetector
-from vehicle.prearm import POSITION_MODES, prearm_failures
+from vehicle.prearm import prearm_failures
 from vehicle.interface import (
     Arm,
     Command,
     CommandResult,
     Disarm,
     Event,
-    FailureType,
     FlightMode,
     GcsLink,
-    Health,
     InjectFailure,
     Land,
     LandedState,
@@ -96,7 +92,7 @@ class RtlPhase(enum.Enum):
     LAND = "land"
 
 
-class FlightModes:
+class FlightModes(FailsafeModes):
     def __init__(self, params: ParameterStore, on_dirty: Callable[[], None] | None = None) -> None:
         """``on_dirty`` is called whenever a decision becomes due outside the watch
         (a command, a setpoint, a parameter change): a swarm marks the vehicle."""
@@ -132,15 +128,7 @@ class FlightModes:
         self._rtl_phase = RtlPhase.CLIMB
         self._rtl_z = 0.0
         self._initialized = False
-        # failsafes, injected failures, crash detection, pre-arm (see the section at the end)
-        self.failures = FailureInjector()
-        self.crash = CrashDetector()
-        self.gcs_lost = False
-        self.prearm_ok = True
-        self._failsafe_flag = False
-        self._failsafe_pending: DelayedAction | None = None
-        self._descend = False                           # LAND without a position estimate (PX4's Descend)
-        self._gps_fallback_from: FlightMode | None = None
+        self._init_failsafes()                  # vehicle.failsafe.FailsafeModes
         params.subscribe(lambda name: self._mark_dirty())
 
     @property
@@ -472,8 +460,9 @@ class FlightModes:
         if self._failsafe_pending is not None:
             timers.append(self._failsafe_pending.due_s)
         at_s = min(timers)
-        battery = dict(battery_below=self._next_battery_threshold(pv), **self.crash.watch(self.armed, self.landed, pv))
-        ground = dict(ground_change=not self.landed, ground_seen=self.landing.ground_seen, **battery)
+        battery = dict(battery_below=self._next_battery_threshold(pv))
+        ground = dict(ground_change=not self.landed, ground_seen=self.landing.ground_seen, **battery,
+                      **self.crash.watch(self.armed, self.landed, pv))
         if self.landed:                                  # takeoff detection
             return Watch(at_s=at_s, z_at_most_m=math.nextafter(-TAKEOFF_DETECT_ALT_M, -math.inf), **ground)
         if self.armed and self.mode is FlightMode.TAKEOFF:
@@ -662,152 +651,3 @@ class FlightModes:
                 self._enter(FlightMode.LAND, now, est)
             else:
                 self.notify(now, Severity.EMERGENCY, "Emergency battery level! Land now")
-
-    # -- failsafes (PX4's framework), injected failures, crash detection, pre-arm checks --
-
-    def health(self) -> Health:
-        return Health(gps_ok=self.failures.gps_ok, battery_ok=self.failures.battery_ok,
-                      motors_ok=self.failures.motors_ok, prearm_ok=self.prearm_ok, failsafe=self.failsafe_active,
-                      crashed=self.crash.crashed)
-
-    @property
-    def failsafe_active(self) -> bool:
-        """A failsafe action is in effect (HEARTBEAT says CRITICAL)."""
-        return self.armed and (self._failsafe_flag or self._gps_fallback_from is not None
-                               or self.battery_level >= BatteryLevel.CRITICAL)
-
-    def _prearm_refusal(self, now: float) -> CommandResult | None:
-        failures = prearm_failures(self, self.params.values())
-        if not failures:
-            return None
-        for reason in failures:
-            self.notify(now, Severity.CRITICAL, f"Preflight Fail: {reason}")
-        return CommandResult(Result.DENIED, f"Arming denied: {', '.join(failures)}")
-
-    def _position_refusal(self, command: Command) -> CommandResult | None:
-        """Without GPS the position modes cannot run (LAND becomes Descend)."""
-        if self.failures.gps_ok:
-            return None
-        target = (command.mode if isinstance(command, SetMode) else FlightMode.TAKEOFF if isinstance(command, Takeoff)
-                  else FlightMode.RTL if isinstance(command, ReturnToLaunch)
-                  else FlightMode.HOLD if isinstance(command, Reposition) else None)
-        if target is None or target is FlightMode.LAND or target not in POSITION_MODES:
-            return None
-        return CommandResult(Result.TEMPORARILY_REJECTED,
-                             f"Switching to {target.name} is currently not possible: GPS lost")
-
-    def _operator_mode_change(self, command: Command) -> None:
-        """An accepted mode change by the operator takes over from a failsafe (PX4)."""
-        if not isinstance(command, (SetMode, Land, ReturnToLaunch, Takeoff)):
-            return
-        self._failsafe_pending, self._failsafe_flag, self._gps_fallback_from = None, False, None
-        if self.mode is FlightMode.LAND and not self.failures.gps_ok:
-            self._descend = True
-
-    def _descend_guidance(self, pv: ParamValues) -> Guidance:
-        """PX4's Descend: level, down at MPC_LAND_SPEED, no position (none is known)."""
-        return Guidance(True, ZLaw.DESCEND, vz_mps=pv["MPC_LAND_SPEED"], roll_rad=0.0, pitch_rad=0.0,
-                        yaw_law=YawLaw.HOLD)
-
-    def _detect_crash(self, now: float, est: Estimate, pv: ParamValues, touched_down: bool) -> None:
-        crash = self.crash.detect(now, est, self.armed, touched_down, pv)
-        if crash is None:
-            return
-        self.notify(now, Severity.EMERGENCY, crash.text)
-        if self.armed:
-            self._disarm(now, "Disarmed: crash detected")
-
-    def _failsafe_input(self, command: GcsLink | InjectFailure, now: float, est: Estimate) -> CommandResult:
-        pv = self.params.values()
-        if isinstance(command, GcsLink):
-            self._gcs_link(command.connected, now, est, pv)
-            return CommandResult(Result.ACCEPTED)
-        refusal = self.failures.refusal(command, pv)
-        if refusal is not None:
-            self.commands_rejected += 1
-            return refusal
-        gps_was_ok = self.failures.gps_ok
-        severity = Severity.INFO if command.failure is FailureType.OK else Severity.CRITICAL
-        for text in self.failures.apply(command):
-            self.notify(now, severity, text)
-        if self.failures.gps_ok != gps_was_ok:
-            self._gps_changed(now, est)
-        return CommandResult(Result.ACCEPTED)
-
-    def _gcs_link(self, connected: bool, now: float, est: Estimate, pv: ParamValues) -> None:
-        """PX4's data link check and NAV_DLL_ACT (ignored disarmed, landed and in LAND)."""
-        if connected:
-            if self.gcs_lost:
-                self.notify(now, Severity.INFO, "Data link regained")
-            self.gcs_lost = False
-            return
-        if self.gcs_lost:
-            return
-        self.gcs_lost = True
-        self.notify(now, Severity.WARNING, "Connection to ground station lost")
-        if self.armed and not self.landed and self.mode is not FlightMode.LAND:
-            self._failsafe(link_loss_action(pv["NAV_DLL_ACT"]), "GCS connection lost", now, est, pv)
-
-    def _failsafe(self, action: FailsafeAction, cause: str, now: float, est: Estimate, pv: ParamValues) -> None:
-        if action is FailsafeAction.NONE:
-            return
-        if action in (FailsafeAction.DISARM, FailsafeAction.TERMINATE):
-            what = "lockdown" if action is FailsafeAction.DISARM else "flight termination"
-            self.notify(now, Severity.EMERGENCY, f"Failsafe activated: {cause}, {what}")
-            self._disarm(now, "Disarmed by failsafe")
-            return
-        if not self.failures.gps_ok:                      # no position: HOLD, RTL and LAND cannot run
-            action = FailsafeAction.DESCEND
-        if self.mode is action.mode and not (action is FailsafeAction.DESCEND and not self._descend):
-            self.notify(now, Severity.WARNING, f"{cause}: already in {self.mode.name}")
-            return
-        self._failsafe_flag = True
-        delay = action_delay_s(action, pv) if self.failures.gps_ok else 0.0
-        if delay > 0.0:
-            self.notify(now, Severity.CRITICAL, f"Failsafe activated: entering Hold for {delay:.0f} seconds")
-            if self.mode is not FlightMode.HOLD:
-                self._enter(FlightMode.HOLD, now, est)
-            self._failsafe_pending = DelayedAction(action, cause, now + delay)
-            return
-        self._take_failsafe_action(action, now, est)
-
-    def _take_failsafe_action(self, action: FailsafeAction, now: float, est: Estimate) -> None:
-        target = action.mode
-        assert target is not None
-        name = "Descend" if action is FailsafeAction.DESCEND else target.name
-        self.notify(now, Severity.CRITICAL, f"Failsafe activated: switching to {name}")
-        self._enter(target, now, est)
-        self._descend = action is FailsafeAction.DESCEND
-
-    def _run_pending_failsafe(self, now: float, est: Estimate) -> None:
-        pending = self._failsafe_pending
-        if pending is None or now < pending.due_s:
-            return
-        self._failsafe_pending = None
-        if self.armed and not self.landed:
-            self._take_failsafe_action(pending.action, now, est)
-
-    def _gps_changed(self, now: float, est: Estimate) -> None:
-        """PX4's mode fallback without a position: POSCTL -> ALTCTL, the rest -> Descend;
-        back to the mode the operator chose when the position returns."""
-        flying = self.armed and not self.landed
-        if not self.failures.gps_ok:
-            if not flying or self.mode is FlightMode.ALTCTL:
-                return
-            self._gps_fallback_from = self.mode
-            self._failsafe_pending = None
-            if self.mode is FlightMode.POSCTL and self._sticks_ok(now, self.params.values()):
-                self.notify(now, Severity.CRITICAL, "Failsafe activated: Autopilot disengaged, switching to ALTCTL")
-                self._enter(FlightMode.ALTCTL, now, est)
-            else:
-                self.notify(now, Severity.CRITICAL, "Failsafe activated: Autopilot disengaged, switching to Descend")
-                self._enter(FlightMode.LAND, now, est)
-                self._descend = True
-            return
-        previous, self._gps_fallback_from = self._gps_fallback_from, None
-        if previous is None or not flying:
-            return
-        if previous is FlightMode.OFFBOARD and not self._stream_ok(now, self.params.values()):
-            previous = FlightMode.HOLD
-        self.notify(now, Severity.INFO, f"Position regained: back to {previous.name}")
-        self._enter(previous, now, est)
