@@ -32,6 +32,7 @@ def _texts(v) -> list[str]:
 
 @pytest.mark.parametrize("action, at_critical, at_emergency", [
     (0, FlightMode.HOLD, FlightMode.HOLD),
+    (1, FlightMode.HOLD, FlightMode.HOLD),            # not among PX4's COM_LOW_BAT_ACT values: as 0
     (2, FlightMode.LAND, FlightMode.LAND),
     (3, FlightMode.RTL, FlightMode.LAND),
 ])

@@ -33,7 +33,7 @@ from gcs_bridge.mavlink.link import MavlinkBridge, SwarmMember
 from gcs_bridge.mavlink.telemetry import ENCODERS, CommStats, TelemetryContext
 from vehicle.dynamics import PlantIndex
 from vehicle.fleet import Fleet
-from vehicle.interface import FlightMode, LandedState
+from vehicle.interface import FailureType, FlightMode, LandedState
 from vehicle.params import ParameterStore
 from vehicle.runtime import Runtime
 
@@ -95,6 +95,13 @@ def random_fleet(rng: np.random.Generator, n: int) -> Fleet:
         m.armed = bool(rng.random() < 0.5)
         m.mode = modes[rng.integers(len(modes))]
         m.landed_state = LandedState(int(rng.integers(0, 5)))
+        # health: failures, a failsafe, a crash, pre-arm (HEARTBEAT system_status, SYS_STATUS bits)
+        m.failures.gps = FailureType.OFF if rng.random() < 0.3 else FailureType.OK
+        m.failures.battery = FailureType.OFF if rng.random() < 0.3 else FailureType.OK
+        m.failures.motor_health[int(rng.integers(0, 4))] = float(rng.random() < 0.7)
+        m.prearm_ok = bool(rng.random() < 0.6)
+        m._failsafe_flag = bool(rng.random() < 0.3)
+        m.crash.crashed = bool(rng.random() < 0.2)
     return fleet
 
 
