@@ -340,3 +340,13 @@ def test_swarm_vehicles_take_their_own_failures_and_crashes():
     assert fleet.decisions - decisions < 200                  # rare decisions, not per step (3 x 500 steps)
     fleet.run_for(3.5)
     assert fleet.vehicle(0).snapshot().mode is FlightMode.RTL
+
+
+def test_without_gps_the_battery_failsafe_return_is_a_descend_too():
+    v = _airborne(COM_LOW_BAT_ACT=3)
+    v.submit(ManualControl(0.0, 0.0, 0.5, 0.0))
+    v.submit(SetMode(FlightMode.ALTCTL))
+    v.submit(GPS_OFF)
+    v._consumed_mah = 0.94 * v.airframe.capacity_mah             # critical: COM_LOW_BAT_ACT 3 returns ...
+    v.run_for(0.1)
+    assert v.snapshot().mode is FlightMode.LAND and v.modes._descend   # ... and without GPS descends

@@ -28,7 +28,7 @@ from vehicle.control import Estimate, Reference
 from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, shape_reference, wake
 from vehicle.failsafe import FailsafeModes
 from vehicle.landing import TAKEOFF_DETECT_ALT_M, GroundEvent, LandingDetector
-from vehicle.prearm import prearm_failures
+from vehicle.prearm import POSITION_MODES, prearm_failures
 from vehicle.interface import (
     Arm,
     Command,
@@ -330,9 +330,12 @@ class FlightModes(FailsafeModes):
         self._set_yaw_ref(est.yaw)
 
     def _enter(self, mode: FlightMode, now: float, est: Estimate) -> None:
+        # no position estimate (GPS lost): every position mode is PX4's Descend instead
+        self._descend = not self.failures.gps_ok and mode in POSITION_MODES
+        if self._descend:
+            mode = FlightMode.LAND
         previous = self.mode
         self.mode = mode
-        self._descend = False
         self._reposition_mps = None
         if mode in STICK_MODES:
             self._sticks_centred = (True, True, True)    # a deflected stick moves from here
