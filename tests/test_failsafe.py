@@ -350,3 +350,24 @@ def test_without_gps_the_battery_failsafe_return_is_a_descend_too():
     v._consumed_mah = 0.94 * v.airframe.capacity_mah             # critical: COM_LOW_BAT_ACT 3 returns ...
     v.run_for(0.1)
     assert v.snapshot().mode is FlightMode.LAND and v.modes._descend   # ... and without GPS descends
+
+
+def test_inject_failure_commands_with_bad_parameters_are_answered_never_raised():
+    from gcs_bridge.mavlink.commands import CommandService
+    from gcs_bridge.mavlink.outbox import StatusTextEncoder
+    from gcs_bridge.mavlink.telemetry import TelemetryContext
+
+    v = _vehicle()
+    service = CommandService(v, TelemetryContext(sysid=1), StatusTextEncoder())
+    results = []
+    for p1, p2, p3 in [(math.nan, 1, 0), (101, 99, 1), (77, 1, 0), (101, 1, -1), (101, 1, math.inf), (4, 1, 0)]:
+        msg = mavlink2.MAVLink_command_long_message(1, 1, mavlink2.MAV_CMD_INJECT_FAILURE, 0, p1, p2, p3, 0, 0, 0, 0)
+        msg._header = mavlink2.MAVLink_header(msg.id, srcSystem=255, srcComponent=190)
+        out = service.handle(msg, 0.0, "peer", None)
+        acks = [o.message for o in out if o.message.get_type() == "COMMAND_ACK"]
+        assert len(acks) == 1
+        results.append(acks[0].result)
+        assert len(out) == 1 or any(o.message.get_type() == "STATUSTEXT" for o in out)
+    assert results == [Result.UNSUPPORTED, Result.UNSUPPORTED, Result.UNSUPPORTED, Result.DENIED, Result.DENIED,
+                       Result.ACCEPTED]
+    assert service.counters.unsupported == 3 and service.counters.rejected == 2

@@ -291,12 +291,14 @@ class CommandService:
 
     def _inject_failure(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
         unit, kind, instance = (_int_param(args.p(n)) for n in (1, 2, 3))
-        if unit not in FailureUnit._value2member_map_ or kind not in FailureType._value2member_map_:
+        try:
+            failure = InjectFailure(FailureUnit(unit), FailureType(kind), 0 if instance is None else instance)
+        except ValueError:
             reason = f"Failure injection: unit {args.p(1):g} type {args.p(2):g} is not supported"
             return self.submit_refusal(reason, Result.UNSUPPORTED)
         if instance is None or instance < 0:
             return self.submit_refusal(f"Failure injection: instance {args.p(3):g} is not a number >= 0")
-        return self._submit(InjectFailure(FailureUnit(unit), FailureType(kind), instance), "Failure injection")
+        return self._submit(failure, "Failure injection")
 
     def _preflight_storage(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
         if self._vehicle.snapshot().armed:
