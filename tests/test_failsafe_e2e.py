@@ -16,6 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from test_mavlink_e2e import connect, take_off
 from vehicle.interface import FlightMode
+from vehicle.params import ParameterStore
 
 M = mavlink2
 INJECT = M.MAV_CMD_INJECT_FAILURE
@@ -152,3 +153,31 @@ def test_mavsdk_failure_plugin_injects_gps_loss_and_sees_the_health_and_the_armi
             await first(tel.subscribe_health(), lambda h: h.is_armable and h.is_global_position_ok, 10, "healthy")
 
     asyncio.run(asyncio.wait_for(flow(), 90))
+
+
+def test_mavproxy_long_inject_failure_is_denied_then_accepted(mavquad_vehicle, tmp_path):
+    """MAVProxy's `long INJECT_FAILURE unit type instance` (the README's way in). Instance 9."""
+    import pytest
+    from test_mavproxy import MAVPROXY, MavproxySession
+    if MAVPROXY is None:
+        pytest.skip("MAVProxy is not installed")
+    v = mavquad_vehicle(9, speed=2)
+    mp = MavproxySession(v.gcs_port, v.sysid, tmp_path)
+    try:
+        mp.expect(f"Detected vehicle {v.sysid}:1", 15)
+        mp.expect(f"Received {len(ParameterStore().names())} parameters", 20)   # before `param set`
+        mp.send("long INJECT_FAILURE 101 1 1")
+        mp.expect("INJECT_FAILURE: DENIED", 10)
+        assert any("Failure injection disabled" in line for line in mp.transcript), mp.tail()
+        mp.send("param set SYS_FAILURE_EN 1")
+        for _ in range(20):                                   # bounded: until the vehicle's value reads 1
+            mp.send("param show SYS_FAILURE_EN")
+            if float(mp.expect("SYS_FAILURE_EN", 5).split()[-1]) == 1.0:
+                break
+            time.sleep(0.2)
+        mp.send("long INJECT_FAILURE 4 1 0")
+        mp.expect("INJECT_FAILURE: ACCEPTED", 10)
+        if not any("GPS lost" in line for line in mp.transcript):    # the event may follow the ACK
+            mp.expect("GPS lost", 5)
+    finally:
+        mp.close()
