@@ -12,10 +12,9 @@ faster than real time: the link is lost when COM_DL_LOSS_T has passed on
 *both* clocks, so a 1 Hz QGC heartbeat is no loss at --speed 20 (wall time
 rules) and a loop that stalls behind real time does not lose a live link
 either (simulated time rules). The wall clock is given (``wall_clock``,
-seconds, monotonic; the link layer or a test provides it). ``deadline()`` is in
-simulated time, as the runtime's timers are: the wall time left scaled by the
-simulated-per-wall rate seen across calls; ``on_timer`` checks both clocks, so
-an early wake-up only re-arms.
+seconds, monotonic; the link layer or a test provides it) and its timer is
+armed in simulated time by :class:`~gcs_bridge.mavlink.wallclock.WallTimers`;
+``on_timer`` checks both clocks, so an early wake-up only re-arms.
 """
 
 from __future__ import annotations
@@ -27,11 +26,8 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.outbox import Outgoing, VehicleAPI
+from gcs_bridge.mavlink.wallclock import WallTimers
 from vehicle.interface import GcsLink
-
-_RATE_WINDOW_S = 0.05            # wall: re-estimate the simulated/wall rate at most this often
-_RATE_LIMITS = (0.01, 1000.0)
-_MIN_DEADLINE_STEP_S = 0.001     # simulated: never re-arm closer than this
 
 
 def is_gcs_heartbeat(msg: mavlink2.MAVLink_message) -> bool:
@@ -50,31 +46,15 @@ class GcsLinkCounters:
 class GcsLinkMonitor:
     def __init__(self, vehicle: VehicleAPI, *, wall_clock: Callable[[], float] = time.monotonic) -> None:
         self._vehicle = vehicle
-        self._wall = wall_clock
+        self._clock = WallTimers(wall_clock)
         self._last_sim_s: float | None = None      # the last GCS heartbeat, simulated ...
         self._last_wall_s = 0.0                    # ... and wall time
         self.lost = False
         self.counters = GcsLinkCounters()
-        self._seen: tuple[float, float] | None = None   # (sim, wall) for the rate
-        self._rate = 1.0
-        self._now_s = 0.0
 
     @property
     def gcs_seen(self) -> bool:
         return self._last_sim_s is not None
-
-    def _observe(self, now_s: float) -> float:
-        wall = self._wall()
-        if self._seen is None:
-            self._seen = (now_s, wall)
-        else:
-            sim0, wall0 = self._seen
-            if wall - wall0 >= _RATE_WINDOW_S:
-                if now_s > sim0:
-                    self._rate = min(max((now_s - sim0) / (wall - wall0), _RATE_LIMITS[0]), _RATE_LIMITS[1])
-                self._seen = (now_s, wall)
-        self._now_s = now_s
-        return wall
 
     def _timeout_s(self) -> float:
         return self._vehicle.params.values()["COM_DL_LOSS_T"]
@@ -85,7 +65,7 @@ class GcsLinkMonitor:
         if not is_gcs_heartbeat(msg):
             return []
         self.counters.gcs_heartbeats += 1
-        self._last_wall_s = self._observe(now_s)
+        self._last_wall_s = self._clock.observe(now_s)
         self._last_sim_s = now_s
         if self.lost:
             self.lost = False
@@ -94,23 +74,16 @@ class GcsLinkMonitor:
         return []
 
     def deadline(self) -> float | None:
+        """COM_DL_LOSS_T after the last GCS heartbeat, on both clocks (None: not armed)."""
         if self._last_sim_s is None or self.lost:
             return None
         timeout = self._timeout_s()
-        wall_left = self._last_wall_s + timeout - self._wall_at(self._now_s)
-        return max(self._last_sim_s + timeout, self._now_s + max(wall_left * self._rate, _MIN_DEADLINE_STEP_S))
-
-    def _wall_at(self, now_s: float) -> float:
-        """The wall time at simulated now_s, from the last observation and the rate."""
-        if self._seen is None:
-            return self._last_wall_s
-        sim0, wall0 = self._seen
-        return wall0 + (now_s - sim0) / self._rate
+        return max(self._last_sim_s + timeout, self._clock.deadline_s(self._last_wall_s + timeout))
 
     def on_timer(self, now_s: float) -> list[Outgoing]:
         if self._last_sim_s is None or self.lost:
             return []
-        wall = self._observe(now_s)
+        wall = self._clock.observe(now_s)
         timeout = self._timeout_s()
         if now_s - self._last_sim_s > timeout and wall - self._last_wall_s > timeout:
             self.lost = True

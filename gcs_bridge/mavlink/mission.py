@@ -57,6 +57,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, addressed_to_us
 from gcs_bridge.mavlink.telemetry import TelemetryContext
+from gcs_bridge.mavlink.wallclock import WallTimers
 from vehicle.interface import CommandResult, Result, Severity
 from vehicle.plan import MAX_ITEMS, AltitudeReference, GeoPoint, Plan, PlanItem, PlanKind, PlanStore
 
@@ -65,7 +66,6 @@ M = mavlink2
 RETRY_S = 0.25          # wall: PX4's MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT
 TIMEOUT_S = 5.0         # wall: PX4's MAVLINK_MISSION_PROTOCOL_TIMEOUT_DEFAULT
 CURRENT_RATE_HZ = 1.0   # simulated: MISSION_CURRENT stream
-_MIN_DEADLINE_STEP_S = 0.001   # simulated: never re-arm a wall timer closer than this
 
 HANDLED = frozenset({
     "MISSION_REQUEST_LIST", "MISSION_CLEAR_ALL", "MISSION_COUNT", "MISSION_REQUEST", "MISSION_REQUEST_INT",
@@ -242,30 +242,16 @@ class MissionService:
         self._ctx = ctx
         self._texts = texts
         self.plans = plans if plans is not None else PlanStore()
-        self._wall = wall_clock
+        self._clock = WallTimers(wall_clock)    # the transfer timers' wall time, as simulated deadlines
         self._transfer: _Transfer | None = None
         self._last_upload: tuple[Partner, int, PlanKind] | None = None   # for a repeated last item
         self._next_current_s = 0.0
-        # simulated/wall rate, from the times seen at calls, to arm wall timers
-        self._seen: tuple[float, float] | None = None
-        self._rate = 1.0
-        self._now_s = 0.0
         self.counters = MissionCounters()
 
     # ---- helpers -----------------------------------------------------------
 
     def _observe(self, now_s: float) -> float:
-        wall = self._wall()
-        if self._seen is None:
-            self._seen = (now_s, wall)
-        else:
-            sim0, wall0 = self._seen
-            if wall - wall0 >= 0.05:
-                if now_s > sim0:
-                    self._rate = min(max((now_s - sim0) / (wall - wall0), 0.01), 1000.0)
-                self._seen = (now_s, wall)
-        self._now_s = now_s
-        return wall
+        return self._clock.observe(now_s)
 
     def _say(self, text: str, severity: Severity = Severity.CRITICAL) -> list[Outgoing]:
         return [Outgoing(m, EVERYONE) for m in self._texts.encode(severity, text)]
@@ -494,12 +480,11 @@ class MissionService:
         # MISSION_CURRENT streams while there is a mission (and goes out at once on every change)
         d = self._next_current_s if self.plans.get(PlanKind.MISSION).items else None
         t = self._transfer
-        if t is not None and self._seen is not None:
+        if t is not None and self._clock.seen:
             due_wall = t.last_recv_wall + TIMEOUT_S
             if t.upload:
                 due_wall = min(due_wall, t.last_sent_wall + RETRY_S)
-            left_wall = due_wall - self._seen[1] - (self._now_s - self._seen[0]) / self._rate
-            wall_d = self._now_s + max(left_wall * self._rate, _MIN_DEADLINE_STEP_S)
+            wall_d = self._clock.deadline_s(due_wall)
             d = wall_d if d is None else min(d, wall_d)
         return d
 
@@ -511,8 +496,7 @@ class MissionService:
             self._next_current_s += step * max(1, math.floor((now_s - self._next_current_s) / step) + 1)
         t = self._transfer
         if t is None:
-            if self._seen is not None:
-                self._now_s = now_s
+            self._clock.advance(now_s)
             return out
         wall = self._observe(now_s)
         if wall - t.last_recv_wall > TIMEOUT_S:
