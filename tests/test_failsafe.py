@@ -371,3 +371,19 @@ def test_inject_failure_commands_with_bad_parameters_are_answered_never_raised()
     assert results == [Result.UNSUPPORTED, Result.UNSUPPORTED, Result.UNSUPPORTED, Result.DENIED, Result.DENIED,
                        Result.ACCEPTED]
     assert service.counters.unsupported == 3 and service.counters.rejected == 2
+
+
+def test_with_signing_on_an_unsigned_gcs_heartbeat_is_no_ground_station():
+    from gcs_bridge.mavlink.signing import Signing
+
+    v = _vehicle()
+    signing = Signing(bytes(range(32)), wall_clock=lambda: 1.7e9)
+    mon = GcsLinkMonitor(v, wall_clock=_Clock(), vouches_for=signing.vouches_for)
+    unsigned = _gcs_heartbeat()
+    unsigned._signed = False
+    mon.handle(unsigned, 0.0, "peer")
+    assert not mon.gcs_seen and mon.deadline() is None              # not armed by an unsigned heartbeat
+    signed = _gcs_heartbeat()
+    signed._signed = True                                           # what the parser sets for a verified one
+    mon.handle(signed, 0.0, "peer")
+    assert mon.gcs_seen and mon.counters.gcs_heartbeats == 1

@@ -41,6 +41,7 @@ from vehicle.interface import (
     Reposition,
     SetMode,
     Severity,
+    StartMission,
     Takeoff,
 )
 from vehicle.params import ParamValues
@@ -131,7 +132,8 @@ class FailsafeModes:
             return None
         target = (command.mode if isinstance(command, SetMode) else FlightMode.TAKEOFF if isinstance(command, Takeoff)
                   else FlightMode.RTL if isinstance(command, ReturnToLaunch)
-                  else FlightMode.HOLD if isinstance(command, Reposition) else None)
+                  else FlightMode.HOLD if isinstance(command, Reposition)
+                  else FlightMode.MISSION if isinstance(command, StartMission) else None)
         if target is None or target is FlightMode.LAND or target not in POSITION_MODES:
             return None
         return CommandResult(Result.TEMPORARILY_REJECTED,
@@ -248,7 +250,10 @@ class FailsafeModes:
         previous, self._gps_fallback_from = self._gps_fallback_from, None
         if previous is None or not flying:
             return
-        if previous is FlightMode.OFFBOARD and not self._stream_ok(now, self.params.values()):
+        pv = self.params.values()
+        if previous is FlightMode.OFFBOARD and not self._stream_ok(now, pv):
             previous = FlightMode.HOLD
+        if previous is FlightMode.MISSION and self.mission.start(now, est, pv, self.landed):
+            previous = FlightMode.HOLD                   # the mission cannot resume: hold instead
         self.notify(now, Severity.INFO, f"Position regained: back to {previous.name}")
         self._enter(previous, now, est)

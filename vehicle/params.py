@@ -94,6 +94,11 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("FD_FAIL_P_TTRI", 0.3, 0.02, 5.0, "s", "pitch beyond FD_FAIL_P this long triggers the failure"),
     ParamDef("MQ_IMPACT_SPD", 3.0, 0.5, 50.0, "m/s", "hitting the ground faster than this is a crash (disarm)"),
     ParamDef("COM_ARM_WO_GPS", 1.0, 0.0, 2.0, "", "arming without GPS: 0 denied, 1 allowed with a warning, 2 allowed", integer=True),
+    # -- missions (PX4's navigator; NAV_ACC_RAD as PX4's multicopter defaults set it) --
+    ParamDef("NAV_ACC_RAD", 2.0, 0.05, 200.0, "m", "waypoint acceptance radius (an item's param2 of 0 uses this)"),
+    ParamDef("NAV_MC_ALT_RAD", 0.8, 0.05, 200.0, "m", "waypoint acceptance altitude, multicopter"),
+    ParamDef("MIS_DIST_1WP", 900.0, 0.0, 10000.0, "m", "the first waypoint must be nearer home than this (0: no check)"),
+    ParamDef("MIS_TKO_LAND_REQ", 0.0, 0.0, 4.0, "", "mission requires 0 nothing, 1 takeoff, 2 landing, 3 both, 4 both or neither", integer=True),
 )
 
 _BY_NAME = {p.name: p for p in PARAMS}

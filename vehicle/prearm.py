@@ -25,7 +25,7 @@ PrearmCheck = Callable[["FlightModes", ParamValues], "str | None"]
 
 # Modes that need a position estimate (PX4's mode requirements).
 POSITION_MODES = frozenset({FlightMode.POSCTL, FlightMode.OFFBOARD, FlightMode.TAKEOFF, FlightMode.HOLD,
-                            FlightMode.RTL, FlightMode.LAND})
+                            FlightMode.RTL, FlightMode.LAND, FlightMode.MISSION})
 BATTERY_CRITICAL = 2      # vehicle.modes.BatteryLevel.CRITICAL (PX4: arming fails at critical or worse)
 
 
@@ -49,9 +49,18 @@ def gps_check(modes: FlightModes, pv: ParamValues) -> str | None:
     return None
 
 
+def mission_check(modes: FlightModes, pv: ParamValues) -> str | None:
+    """PX4's missionCheck: arming in AUTO.MISSION needs a feasible mission."""
+    if modes.mode is not FlightMode.MISSION:
+        return None
+    reason = modes.mission.feasible(modes.landed, pv)
+    return None if reason is None else f"Mission: {reason}"
+
+
 PREARM_CHECKS: tuple[PrearmCheck, ...] = (
     battery_check,
     gps_check,
+    mission_check,
 )
 
 

@@ -1,8 +1,9 @@
 """The GCS link check (PX4's data link loss, commander's dataLinkCheck), sans-I/O.
 
 A ground station is seen by its HEARTBEAT; :func:`is_gcs_heartbeat` is the one
-place that judges whether a heartbeat counts as a GCS (a link-signing check
-belongs there). Once a GCS has been seen, no GCS heartbeat for COM_DL_LOSS_T
+place that judges whether a heartbeat counts as a GCS: MAV_TYPE_GCS, and
+vouched for by signing (with signing on, an unsigned heartbeat is delivered
+but never counts as a ground station). Once a GCS has been seen, no GCS heartbeat for COM_DL_LOSS_T
 is a lost link, and the vehicle is told so with a :class:`~vehicle.interface.GcsLink`
 command; the next GCS heartbeat tells it the link is back. The vehicle decides
 what to do (NAV_DLL_ACT after COM_FAIL_ACT_T); this service only judges the link.
@@ -30,10 +31,11 @@ from gcs_bridge.mavlink.wallclock import WallTimers
 from vehicle.interface import GcsLink
 
 
-def is_gcs_heartbeat(msg: mavlink2.MAVLink_message) -> bool:
-    """Whether a HEARTBEAT is a ground station's (PX4: MAV_TYPE_GCS). The one place
-    a heartbeat is judged as a GCS."""
-    return msg.get_type() == "HEARTBEAT" and msg.type == mavlink2.MAV_TYPE_GCS
+def is_gcs_heartbeat(msg: mavlink2.MAVLink_message, vouched: bool = True) -> bool:
+    """Whether a HEARTBEAT is a ground station's (PX4: MAV_TYPE_GCS), ``vouched``
+    being what signing says of its sender. The one place a heartbeat is judged
+    as a GCS."""
+    return vouched and msg.get_type() == "HEARTBEAT" and msg.type == mavlink2.MAV_TYPE_GCS
 
 
 @dataclass(slots=True)
@@ -44,8 +46,11 @@ class GcsLinkCounters:
 
 
 class GcsLinkMonitor:
-    def __init__(self, vehicle: VehicleAPI, *, wall_clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, vehicle: VehicleAPI, *, wall_clock: Callable[[], float] = time.monotonic,
+                 vouches_for: Callable[[mavlink2.MAVLink_message], bool] = lambda msg: True) -> None:
+        """``vouches_for``: signing's trust in a message's sender (Signing.vouches_for)."""
         self._vehicle = vehicle
+        self._vouches_for = vouches_for
         self._clock = WallTimers(wall_clock)
         self._last_sim_s: float | None = None      # the last GCS heartbeat, simulated ...
         self._last_wall_s = 0.0                    # ... and wall time
@@ -62,7 +67,7 @@ class GcsLinkMonitor:
     def handle(self, msg: mavlink2.MAVLink_message, now_s: float, sender: Hashable) -> list[Outgoing]:
         """A HEARTBEAT from a peer. Nothing is sent back (the vehicle's own events say
         "Data link regained")."""
-        if not is_gcs_heartbeat(msg):
+        if not is_gcs_heartbeat(msg, self._vouches_for(msg)):
             return []
         self.counters.gcs_heartbeats += 1
         self._last_wall_s = self._clock.observe(now_s)
