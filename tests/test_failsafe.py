@@ -387,3 +387,15 @@ def test_with_signing_on_an_unsigned_gcs_heartbeat_is_no_ground_station():
     signed._signed = True                                           # what the parser sets for a verified one
     mon.handle(signed, 0.0, "peer")
     assert mon.gcs_seen and mon.counters.gcs_heartbeats == 1
+
+
+def test_arming_with_home_moved_outside_the_fence_is_denied():
+    from vehicle.geofence import FenceCircle, Geofence
+    from vehicle.interface import SetHome, UseGeofence
+
+    v = _vehicle()
+    assert v.submit(UseGeofence(Geofence(circles=(FenceCircle(True, 0.0, 0.0, 50.0),)))).accepted
+    assert v.submit(SetHome((200.0, 0.0, 0.0))).accepted          # home now outside the inclusion circle
+    r = v.submit(Arm())
+    assert r.result == Result.DENIED and "doesn't contain Home position" in r.reason
+    assert "Preflight Fail: Geofence invalid, doesn't contain Home position" in _texts(v)

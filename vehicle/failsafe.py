@@ -36,6 +36,7 @@ from vehicle.interface import (
     Health,
     InjectFailure,
     Land,
+    OrbitCommand,
     Result,
     ReturnToLaunch,
     Reposition,
@@ -133,7 +134,8 @@ class FailsafeModes:
         target = (command.mode if isinstance(command, SetMode) else FlightMode.TAKEOFF if isinstance(command, Takeoff)
                   else FlightMode.RTL if isinstance(command, ReturnToLaunch)
                   else FlightMode.HOLD if isinstance(command, Reposition)
-                  else FlightMode.MISSION if isinstance(command, StartMission) else None)
+                  else FlightMode.MISSION if isinstance(command, StartMission)
+                  else FlightMode.ORBIT if isinstance(command, OrbitCommand) else None)
         if target is None or target is FlightMode.LAND or target not in POSITION_MODES:
             return None
         return CommandResult(Result.TEMPORARILY_REJECTED,

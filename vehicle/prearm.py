@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from vehicle.geofence import home_inside_fence
 from vehicle.interface import FlightMode
 from vehicle.params import ParamValues
 
@@ -25,7 +26,8 @@ PrearmCheck = Callable[["FlightModes", ParamValues], "str | None"]
 
 # Modes that need a position estimate (PX4's mode requirements).
 POSITION_MODES = frozenset({FlightMode.POSCTL, FlightMode.OFFBOARD, FlightMode.TAKEOFF, FlightMode.HOLD,
-                            FlightMode.RTL, FlightMode.LAND, FlightMode.MISSION})
+                            FlightMode.RTL, FlightMode.LAND, FlightMode.MISSION,
+                            FlightMode.ORBIT})
 BATTERY_CRITICAL = 2      # vehicle.modes.BatteryLevel.CRITICAL (PX4: arming fails at critical or worse)
 
 
@@ -57,10 +59,20 @@ def mission_check(modes: FlightModes, pv: ParamValues) -> str | None:
     return None if reason is None else f"Mission: {reason}"
 
 
+def geofence_check(modes: FlightModes, pv: ParamValues) -> str | None:
+    """PX4's geofenceCheck: home must satisfy the fence in use (it may have moved
+    out of it since the upload, by DO_SET_HOME)."""
+    home_n, home_e, _ = modes.home_ned_m
+    if home_inside_fence(modes.fence.fence, home_n, home_e):
+        return None
+    return "Geofence invalid, doesn't contain Home position"
+
+
 PREARM_CHECKS: tuple[PrearmCheck, ...] = (
     battery_check,
     gps_check,
     mission_check,
+    geofence_check,
 )
 
 

@@ -256,4 +256,6 @@ def build_snapshot(time_s: float, state, acceleration_ned_mps2, voltages_v, af: 
         counters=Counters(modes.commands_rejected, modes.setpoints_rejected, steps, control_steps),
         health=modes.health(),
         mission=modes.mission.progress,
+        home_ned_m=modes.home_ned_m,
+        orbit=modes.orbit_status,
     )

@@ -26,6 +26,8 @@ MAVLink fixes by convention are interpreted here:
 * 420 INJECT_FAILURE: param1 failure unit, param2 failure type, param3
   instance, as PX4 SITL reads them; the vehicle decides (DENIED unless
   SYS_FAILURE_EN is 1, UNSUPPORTED for a unit or type it cannot fail).
+* 519 REQUEST_PROTOCOL_VERSION and REQUEST_MESSAGE 300: PROTOCOL_VERSION as PX4
+  sends it (gcs_bridge.mavlink.protocol_version).
 * 512 REQUEST_MESSAGE, 520 REQUEST_AUTOPILOT_CAPABILITIES, 511
   SET_MESSAGE_INTERVAL, 510 GET_MESSAGE_INTERVAL: answered from the link's
   stream table and the telemetry encoders.
@@ -40,6 +42,7 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs_bridge.mavlink.protocol_version import MAVLINK_MSG_ID_PROTOCOL_VERSION, protocol_version
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI, addressed_to_us
 from gcs_bridge.mavlink.telemetry import ENCODERS, NAME_BY_MSGID, StreamScheduler, TelemetryContext
 from vehicle.interface import (
@@ -76,8 +79,9 @@ CAPABILITIES = (
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_FTP                    # read-only MAVLink FTP (component metadata)
 )
-# Not claimed: FTP (requests get a NAK), TERRAIN, FLIGHT_TERMINATION.
+# Not claimed: TERRAIN, FLIGHT_TERMINATION.
 
 # PX4 version encoding: major << 24 | minor << 16 | patch << 8 | type (0xFF release).
 # We report the PX4 behaviour we emulate, so clients pick their PX4 code paths;
@@ -161,6 +165,11 @@ class CommandService:
             mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_message_interval,
             mavlink2.MAV_CMD_PREFLIGHT_STORAGE: self._preflight_storage,
             mavlink2.MAV_CMD_INJECT_FAILURE: self._inject_failure,
+            mavlink2.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._request_protocol_version,
+        }
+        # messages that REQUEST_MESSAGE may ask for and no stream encoder builds
+        self._messages: dict[int, Callable[[float], mavlink2.MAVLink_message]] = {
+            MAVLINK_MSG_ID_PROTOCOL_VERSION: lambda now_s: protocol_version(),
         }
 
     def register(self, command: int, handler: Callable[[CommandArgs, float, Hashable, LinkStreams],
@@ -170,6 +179,13 @@ class CommandService:
         if command in self._handlers:
             raise ValueError(f"command {command} already has a handler")
         self._handlers[command] = handler
+
+    def register_message(self, msgid: int, build: Callable[[float], mavlink2.MAVLink_message]) -> None:
+        """Let another service answer MAV_CMD_REQUEST_MESSAGE for one message id
+        (``build(now_s)``; e.g. COMPONENT_METADATA, which no stream encoder has)."""
+        if msgid in self._messages:
+            raise ValueError(f"message {msgid} already has a builder")
+        self._messages[msgid] = build
 
     # ---- entry points ------------------------------------------------------
 
@@ -343,6 +359,9 @@ class CommandService:
             return [], CommandResult(Result.DENIED, "param1 is not a message id")
         if msgid == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return [Outgoing(self.autopilot_version(), sender)], CommandResult(Result.ACCEPTED)
+        build = self._messages.get(msgid)
+        if build is not None:
+            return [Outgoing(build(now_s), sender)], CommandResult(Result.ACCEPTED)
         name = NAME_BY_MSGID.get(msgid)
         if name is None or name not in ENCODERS:
             return [], CommandResult(Result.UNSUPPORTED)
@@ -352,6 +371,10 @@ class CommandService:
         if args.p(1) != 1.0:
             return [], CommandResult(Result.ACCEPTED)   # param1 0: "do not send", nothing to do
         return [Outgoing(self.autopilot_version(), sender)], CommandResult(Result.ACCEPTED)
+
+    def _request_protocol_version(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
+        """519 (deprecated for REQUEST_MESSAGE 300): PROTOCOL_VERSION, then ACCEPTED, as PX4."""
+        return [Outgoing(protocol_version(), sender)], CommandResult(Result.ACCEPTED)
 
     def _set_message_interval(self, args: CommandArgs, now_s: float, sender: Hashable, link: LinkStreams):
         msgid = _int_param(args.p(1))

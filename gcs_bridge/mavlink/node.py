@@ -33,18 +33,21 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.commands import CommandService
+from gcs_bridge.mavlink.component_messages import MAVLINK_MSG_ID_COMPONENT_INFORMATION, MAVLINK_MSG_ID_COMPONENT_METADATA
+from gcs_bridge.mavlink.component_metadata import metadata_for
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.gcs_link import GcsLinkMonitor
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
-from gcs_bridge.mavlink.flyview import FlyViewCommands
 from gcs_bridge.mavlink.home_frame import HomeFrame
 from gcs_bridge.mavlink.mission_start import MissionStartCommand
+from gcs_bridge.mavlink.flyview import FlyViewCommands, OrbitStatusStream
 from gcs_bridge.mavlink.manual import ManualControlService
 from gcs_bridge.mavlink.offboard import OffboardService
 from gcs_bridge.mavlink.outbox import EVERYONE, Outgoing, StatusTextEncoder, VehicleAPI
 from gcs_bridge.mavlink.params import ParamService
 from gcs_bridge.mavlink.setup_signing import SetupSigningService
 from gcs_bridge.mavlink.signing import Signing
+from gcs_bridge.mavlink.plan_geometry import PlanGeometry
 from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, SharedSchedule, StreamScheduler, TelemetryContext
 from vehicle.interface import Event, Snapshot
 
@@ -161,15 +164,24 @@ class MavlinkNode:
         self.params = ParamService(vehicle, ctx, self.texts, burst=param_burst, period_s=param_period_s)
         self.offboard = OffboardService(vehicle, ctx, self.texts)
         self.manual = ManualControlService(vehicle, ctx, self.texts)
-        self.flyview = FlyViewCommands(self.commands, ctx)
+        self.flyview = FlyViewCommands(self.commands, ctx, vehicle)
+        self.orbit_status = OrbitStatusStream(ctx)
         self.mission = MissionService(ctx, self.texts, getattr(vehicle, "plans", None))   # the vehicle's own plans
+        self.plan_geometry = PlanGeometry(vehicle, ctx, getattr(vehicle, "plans", None), self.texts)
+        self.plan_geometry.sync()              # plans the vehicle already holds
         self.commands.register(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
                                lambda args, now_s, sender, link: self.mission.set_current_command(args.p(1)))
         self.mission_start = MissionStartCommand(self.commands)
         modes = getattr(vehicle, "modes", None)
         if modes is not None:                   # the executor flies in NED from this home
             modes.mission.set_local_frame(HomeFrame(ctx))
-        self.ftp = FtpService(ctx)
+        # component metadata (QGC's parameter descriptions): built once per parameter set, shared by a swarm
+        metadata = metadata_for(vehicle.params.definitions())
+        self.ftp = FtpService(ctx, metadata.files)
+        self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_METADATA,
+                                       lambda now_s: metadata.component_metadata(int(now_s * 1000)))
+        self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_INFORMATION,
+                                       lambda now_s: metadata.component_information(int(now_s * 1000)))
         self.signing = Signing() if signing is None else signing
         self.setup_signing = SetupSigningService(self.signing, ctx.sysid, ctx.compid, self.texts)
         self.gcs_link = GcsLinkMonitor(vehicle, vouches_for=self.signing.vouches_for)
@@ -214,6 +226,7 @@ class MavlinkNode:
             out = self.params.handle(msg, now_s, peer)
         elif kind in _MISSION_TYPES:
             out = self.mission.handle(msg, now_s, peer)
+            out += self.plan_geometry.sync()   # a fence or rally plan the vehicle must use now
         elif kind == "FILE_TRANSFER_PROTOCOL":
             out = self.ftp.handle(msg, now_s, peer)
         elif kind == "HEARTBEAT":
@@ -240,7 +253,8 @@ class MavlinkNode:
         """The next instant this node's on_timer has work (streams on a shared
         schedule are not this node's to send)."""
         times = [link.streams.deadline() for link in self.links.values() if link.shared is None]
-        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline()]
+        times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline(),
+                  self.orbit_status.deadline(), self.ftp.deadline()]
         times.append(self.gcs_link.deadline())
         return min((t for t in times if t is not None), default=None)
 
@@ -263,6 +277,8 @@ class MavlinkNode:
         out.extend(self.manual.on_timer(now_s))
         out.extend(self.mission.track(snapshot.mission))
         out.extend(self.mission.on_timer(now_s))
+        out.extend(self.orbit_status.on_timer(now_s, snapshot))
+        out.extend(self.ftp.on_timer(now_s))
         out.extend(self.gcs_link.on_timer(now_s))
         self.counters.sent += len(out)
         return out
