@@ -25,8 +25,11 @@ import math
 from collections.abc import Callable
 
 from vehicle.control import Estimate, Reference
+from vehicle.failsafe import FailsafeModes
 from vehicle.geofence import CHECK_PERIOD_S, FenceLimits, FenceMonitor, Geofence, GeofenceAction, areas_containing
-from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, on_ground, shape_reference, wake
+from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, shape_reference, wake
+from vehicle.landing import TAKEOFF_DETECT_ALT_M, GroundEvent, LandingDetector
+from vehicle.prearm import POSITION_MODES, prearm_failures
 from vehicle.interface import (
     Arm,
     Command,
@@ -34,6 +37,8 @@ from vehicle.interface import (
     Disarm,
     Event,
     FlightMode,
+    GcsLink,
+    InjectFailure,
     Land,
     LandedState,
     Result,
@@ -69,9 +74,6 @@ from vehicle.setpoints import (
     to_ned,
 )
 
-# A vehicle on the ground (guidance.on_ground) this long has landed; one this high has taken off.
-_LANDED_TIME_S = 0.3
-TAKEOFF_DETECT_ALT_M = 0.1
 # OFFBOARD needs setpoints faster than 2 Hz: the newest must be this fresh.
 _OFFBOARD_STREAM_MAX_AGE_S = 0.5
 # Takeoff is done this close to its altitude with the reference settled; RTL's
@@ -101,7 +103,7 @@ class RtlPhase(enum.Enum):
     LAND = "land"
 
 
-class FlightModes:
+class FlightModes(FailsafeModes):
     def __init__(self, params: ParameterStore, on_dirty: Callable[[], None] | None = None,
                  plans: PlanStore | None = None) -> None:
         """``on_dirty`` is called whenever a decision becomes due outside the watch
@@ -110,7 +112,7 @@ class FlightModes:
         self.params = params
         self.armed = False
         self.mode = FlightMode.HOLD
-        self.landed = True
+        self.landing = LandingDetector()
         self.landed_state = LandedState.ON_GROUND
         self.events: list[Event] = []
         self.commands_rejected = 0
@@ -132,9 +134,6 @@ class FlightModes:
         self._sticks_time_s = -math.inf
         self._sticks_centred = (True, True, True)        # horizontal, vertical, yaw: holding
         self._setpoint_time_s = -math.inf
-        self._landed_since_s: float | None = 0.0
-        self._armed_since_s = 0.0
-        self._took_off_since_arming = False
         self._hold_n = 0.0
         self._hold_e = 0.0
         self._hold_z = 0.0
@@ -148,9 +147,15 @@ class FlightModes:
         self.rally_points: tuple[RallyPoint, ...] = ()
         self.orbit: Orbit | None = None
         self._initialized = False
+        self._init_failsafes()                  # vehicle.failsafe.FailsafeModes
         params.subscribe(lambda name: self._mark_dirty())
         self.mission = MissionExecutor(PlanStore() if plans is None else plans, self.notify)
         self.mission.plans.subscribe(lambda: None if self.mission.moving_current else self._mark_dirty())
+
+    @property
+    def landed(self) -> bool:
+        """On the ground, as the landing detector last decided."""
+        return self.landing.landed
 
     def _mark_dirty(self) -> None:
         self.dirty = True
@@ -165,6 +170,12 @@ class FlightModes:
             return self._accept_setpoint(command.setpoint, now, est)
         if isinstance(command, ManualControl):
             return self._accept_sticks(command, now)
+        if isinstance(command, (GcsLink, InjectFailure)):
+            return self._failsafe_input(command, now, est)
+        refusal = self._position_refusal(command)
+        if refusal is not None:
+            self.commands_rejected += 1
+            return refusal
         if isinstance(command, Reposition):
             result = self._reposition(command, now, est)
             if not result.accepted:
@@ -180,6 +191,8 @@ class FlightModes:
         result = self._decide(command, now, est)
         if not result.accepted:
             self.commands_rejected += 1
+        else:
+            self._operator_mode_change(command)
         return result
 
     def _decide(self, command: Command, now: float, est: Estimate) -> CommandResult:
@@ -193,6 +206,8 @@ class FlightModes:
                 return CommandResult(Result.TEMPORARILY_REJECTED, "Arming denied: no offboard setpoint stream")
             if not command.force and not self.landed:
                 return CommandResult(Result.TEMPORARILY_REJECTED, "Arming denied: not landed")
+            if not command.force and (refused := self._prearm_refusal(now)) is not None:
+                return refused
             self._arm(now, est)
             return CommandResult(Result.ACCEPTED)
         if isinstance(command, Disarm):
@@ -257,6 +272,8 @@ class FlightModes:
         if reason:
             return CommandResult(Result.DENIED, reason)
         if not self.armed:
+            if (refused := self._prearm_refusal(now)) is not None:
+                return refused
             self._arm(now, est)
         self._enter(FlightMode.MISSION, now, est)
         return CommandResult(Result.ACCEPTED)
@@ -356,14 +373,15 @@ class FlightModes:
 
     def _arm(self, now: float, est: Estimate) -> None:
         self.armed = True
-        self._armed_since_s = now
-        self._took_off_since_arming = False
+        self.landing.on_arm(now)
+        self.crash.on_arm()
         self._capture_hold(est)
         self._set_z_ref(est.z)
         self.notify(now, Severity.INFO, "Armed")
 
     def _disarm(self, now: float, why: str) -> None:
         self.armed = False
+        self._failsafe_pending, self._failsafe_flag = None, False
         self.notify(now, Severity.INFO, why)
 
     def _capture_hold(self, est: Estimate) -> None:
@@ -371,6 +389,10 @@ class FlightModes:
         self._set_yaw_ref(est.yaw)
 
     def _enter(self, mode: FlightMode, now: float, est: Estimate) -> None:
+        # no position estimate (GPS lost): every position mode is PX4's Descend instead
+        self._descend = not self.failures.gps_ok and mode in POSITION_MODES
+        if self._descend:
+            mode = FlightMode.LAND
         previous = self.mode
         self.mode = mode
         self._reposition_mps = None
@@ -419,7 +441,7 @@ class FlightModes:
         Returns the controller's reference, or None when the rotors should idle
         (armed on the ground) or stop (disarmed)."""
         if self.dirty or wake(self.watch, self.guidance, now, est.x, est.y, est.z, est.vx, est.vy, est.vz,
-                              self.z_ref, battery_remaining):
+                              self.z_ref, battery_remaining, est.roll, est.pitch):
             self.decide(now, est, self.z_ref, self.yaw_ref, battery_remaining)
         ref, self.z_ref, self.yaw_ref = shape_reference(self.guidance, self.z_ref, self.yaw_ref, est.z, est.yaw, dt,
                                                         x_n_m=est.x, y_e_m=est.y)
@@ -438,7 +460,10 @@ class FlightModes:
             self._set_z_ref(est.z)
             self._initialized = True
         self._refresh_offboard_holds(est)
+        was_on_ground = self.landing.ground_seen
         self._detect_landing(now, est, pv)
+        self._detect_crash(now, est, pv, touched_down=self.landing.ground_seen and not was_on_ground)
+        self._run_pending_failsafe(now, est)
         if self.mode in STICK_MODES and not self._sticks_ok(now, pv):
             self._stick_loss(now, est, pv)
         self._battery_failsafe(now, est, pv, battery_remaining)
@@ -454,39 +479,19 @@ class FlightModes:
         else:
             self.guidance = Guidance(flying=False)
             self.landed_state = LandedState.ON_GROUND if self.landed else LandedState.IN_AIR
+        self.prearm_ok = self.armed or not prearm_failures(self, pv)
         self.watch = self._watch(pv, est)
         self._z_ref_set = self._yaw_ref_set = None
 
     def _detect_landing(self, now: float, est: Estimate, pv: ParamValues) -> None:
-        if self.landed:
-            if est.z < -TAKEOFF_DETECT_ALT_M:
-                self.landed = False
-                self._landed_since_s = None
-                if self.armed:
-                    self._took_off_since_arming = True
-                    self.notify(now, Severity.INFO, "Takeoff detected")
-            elif self.armed:
-                delay = self._auto_disarm_delay_s(pv)
-                if delay >= 0.0 and now - self._auto_disarm_since_s(now) >= delay:
-                    self._disarm(now, "Disarmed by auto disarm on the ground")
-            return
-        if on_ground(est.z, est.vz):
-            if self._landed_since_s is None:
-                self._landed_since_s = now
-            if now - self._landed_since_s >= _LANDED_TIME_S:
-                self.landed = True
-                self._landed_since_s = now
-                self.notify(now, Severity.INFO, "Landing detected")
-                self._capture_hold(est)
-        else:
-            self._landed_since_s = None
-
-    def _auto_disarm_delay_s(self, pv: ParamValues) -> float:
-        return pv["COM_DISARM_LAND"] if self._took_off_since_arming else pv["COM_DISARM_PRFLT"]
-
-    def _auto_disarm_since_s(self, now: float) -> float:
-        landed_at = now if self._landed_since_s is None else self._landed_since_s
-        return max(landed_at, self._armed_since_s)
+        event = self.landing.detect(now, est.z, est.vz, self.armed, pv)
+        if event is GroundEvent.TAKEOFF and self.armed:
+            self.notify(now, Severity.INFO, "Takeoff detected")
+        elif event is GroundEvent.AUTO_DISARM:
+            self._disarm(now, "Disarmed by auto disarm on the ground")
+        elif event is GroundEvent.LANDED:
+            self.notify(now, Severity.INFO, "Landing detected")
+            self._capture_hold(est)
 
     def _transitions(self, now: float, est: Estimate) -> None:
         """The mode's own ends: takeoff reached, RTL's climb done, home reached."""
@@ -528,13 +533,14 @@ class FlightModes:
             timers.append(self._setpoint_time_s + pv["COM_OF_LOSS_T"])
         if self.mode in STICK_MODES:
             timers.append(self._sticks_time_s + pv["COM_RC_LOSS_T"])
-        if self.landed and self.armed and self._auto_disarm_delay_s(pv) >= 0.0:
-            timers.append(self._auto_disarm_since_s(math.inf) + self._auto_disarm_delay_s(pv))
-        if not self.landed and self._landed_since_s is not None:
-            timers.append(self._landed_since_s + _LANDED_TIME_S)
+        timers += self.landing.timers(self.armed, pv)
+        timers += self.crash.timers(pv)
+        if self._failsafe_pending is not None:
+            timers.append(self._failsafe_pending.due_s)
         at_s = min(timers)
         battery = dict(battery_below=self._next_battery_threshold(pv))
-        ground = dict(ground_change=not self.landed, ground_seen=self._landed_since_s is not None, **battery)
+        ground = dict(ground_change=not self.landed, ground_seen=self.landing.ground_seen, **battery,
+                      **self.crash.watch(self.armed, self.landed, pv))
         if self.landed:                                  # takeoff detection
             return Watch(at_s=at_s, z_at_most_m=math.nextafter(-TAKEOFF_DETECT_ALT_M, -math.inf), **ground)
         if self.armed and self.mode is FlightMode.TAKEOFF:
@@ -571,7 +577,7 @@ class FlightModes:
             return self._stick_guidance(est, pv)
         land = Guidance(True, ZLaw.DESCEND, vz_mps=pv["MPC_LAND_SPEED"], **hold)
         if mode is FlightMode.LAND:
-            return land
+            return self._descend_guidance(pv) if self._descend else land
         if mode is FlightMode.RTL:
             if self._rtl_phase is RtlPhase.CLIMB:
                 return Guidance(True, ZLaw.RAMP, self._rtl_z, up, dn, kz, **hold)

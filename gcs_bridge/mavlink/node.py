@@ -36,6 +36,7 @@ from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.component_messages import MAVLINK_MSG_ID_COMPONENT_INFORMATION, MAVLINK_MSG_ID_COMPONENT_METADATA
 from gcs_bridge.mavlink.component_metadata import metadata_for
 from gcs_bridge.mavlink.ftp import FtpService
+from gcs_bridge.mavlink.gcs_link import GcsLinkMonitor
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.home_frame import HomeFrame
 from gcs_bridge.mavlink.mission_start import MissionStartCommand
@@ -183,6 +184,7 @@ class MavlinkNode:
                                        lambda now_s: metadata.component_information(int(now_s * 1000)))
         self.signing = Signing() if signing is None else signing
         self.setup_signing = SetupSigningService(self.signing, ctx.sysid, ctx.compid, self.texts)
+        self.gcs_link = GcsLinkMonitor(vehicle, vouches_for=self.signing.vouches_for)
         self.counters = NodeCounters()
 
     def cap_stream_rates(self, max_hz: float, now_s: float = 0.0) -> None:
@@ -227,6 +229,8 @@ class MavlinkNode:
             out += self.plan_geometry.sync()   # a fence or rally plan the vehicle must use now
         elif kind == "FILE_TRANSFER_PROTOCOL":
             out = self.ftp.handle(msg, now_s, peer)
+        elif kind == "HEARTBEAT":
+            out = self.gcs_link.handle(msg, now_s, peer)
         elif kind == "TIMESYNC":
             out = self._timesync(msg, now_s, peer)
         elif kind == "SETUP_SIGNING":
@@ -251,6 +255,7 @@ class MavlinkNode:
         times = [link.streams.deadline() for link in self.links.values() if link.shared is None]
         times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline(),
                   self.orbit_status.deadline(), self.ftp.deadline()]
+        times.append(self.gcs_link.deadline())
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
@@ -274,6 +279,7 @@ class MavlinkNode:
         out.extend(self.mission.on_timer(now_s))
         out.extend(self.orbit_status.on_timer(now_s, snapshot))
         out.extend(self.ftp.on_timer(now_s))
+        out.extend(self.gcs_link.on_timer(now_s))
         self.counters.sent += len(out)
         return out
 
