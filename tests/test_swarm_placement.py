@@ -109,7 +109,9 @@ def test_process_workers_that_raise_die_or_ignore_stop_are_reported_and_the_call
 def test_run_workers_streams_every_event_and_returns_the_outcomes():
     events = []
     specs = [{"max_s": 0.3}, {"fail": "raise"}, {"ignore_stop": True, "max_s": WORKER_MAX_S}]
-    outcomes = run_workers(swarm_workers.udp_echo, specs, backend="process", timeout_s=1.0, stop_grace_s=0.5,
+    # the timeout must outlast spawning three interpreters on a busy machine, so
+    # that only the worker that ignores the stop is still running when it falls
+    outcomes = run_workers(swarm_workers.udp_echo, specs, backend="process", timeout_s=6.0, stop_grace_s=0.5,
                            on_event=events.append, import_paths=[TESTS])
     assert [o.status for o in outcomes] == [DONE, FAILED, KILLED]
     assert outcomes[0].result == {"answered": 0, "stopped": False}
