@@ -16,21 +16,25 @@ per instant and address instead of one per frame; every receiver we know
 datagram. Frames to one address keep their order (and so their sequence
 numbers) across datagrams; counters and the tlog still count frames.
 
-Incoming datagrams are parsed by a robust pymavlink parser kept per peer. A
+Input comes in two stages (:mod:`gcs_bridge.mavlink.intake`), so that no
+flood can starve the loop. ``read`` takes every datagram the socket holds into
+one preallocated buffer and sorts it from its bytes alone: bad magic, bad
+length, unknown message, a frame for another system (its target byte; in a
+swarm QGroundControl sends every vehicle's traffic to every vehicle), bad CRC
+-- each counted by reason, none decoded. Well-formed frames wait in a queue per
+source address. ``take`` then decodes (pymavlink), logs and hands to the
+services a bounded share per control period, round-robin over the peers. A
 datagram carries whole frames: bytes left over at its end (a truncated frame)
-are counted and dropped, never carried into the next datagram. Bad CRCs, bad
-prefixes and unknown message ids are counted too (SYS_STATUS errors_comm /
-drop_rate_comm); nothing a peer sends raises.
+are counted and dropped, never carried into the next datagram. The kernel's
+own drops on the socket (SO_RXQ_OVFL) are counted too; all of it reaches
+SYS_STATUS and the summary line, and nothing a peer sends raises.
 
-Before any decode, frames addressed to another system are cut out of each
-datagram by reading their target byte (:mod:`gcs_bridge.mavlink.routing`): in
-a swarm, QGroundControl sends every vehicle's traffic to every vehicle. They
-are counted (``foreign_in``), not decoded, and are no errors in SYS_STATUS.
-
-With MAVLink 2 signing on (:mod:`gcs_bridge.mavlink.signing`), frames that
-are unsigned, signed with another key or replayed are cut out next, also
-before any decode or tlog write, and counted per reason; what is left is marked
-with pymavlink's ``get_signed()``, and every frame sent is signed.
+With MAVLink 2 signing on (:mod:`gcs_bridge.mavlink.signing`), unsigned
+frames off PX4's allow-list are rejected in the sort (the link's frame
+filter), and signed frames whose signature or timestamp fails just before
+their decode (a hash, so within the per-peer budget): none reaches a decode
+or the tlog, each is counted by reason; what is left is marked with
+pymavlink's ``get_signed()``, and every frame sent is signed.
 
 A :class:`VehicleEndpoint` is one vehicle's MAVLink side: its sans-I/O
 :class:`~gcs_bridge.mavlink.node.MavlinkNode`, its links and its place in the
@@ -65,11 +69,12 @@ from gcs_bridge.mavlink import layout
 from gcs_bridge.mavlink.batch import FRAME_OVERHEAD
 from gcs_bridge.mavlink.fleet_streams import FleetStreams
 from gcs_bridge.mavlink.framing import Framer
+from gcs_bridge.mavlink.intake import DropReason, DropTotals, FrameFilter, Intake, sort_frames
 from gcs_bridge.mavlink.layout import API_DESTINATION_PORT, GCS_DESTINATION_PORT, addressing
 from gcs_bridge.mavlink.node import MavlinkNode, OnLink, Peer
 from gcs_bridge.mavlink.outbox import Outgoing
-from gcs_bridge.mavlink.routing import INCOMPAT_SIGNED, SIGNATURE_LEN, drop_foreign_frames
-from gcs_bridge.mavlink.signing import Signing, carries_key, checkpoint_all, mark_signed, screen_into
+from gcs_bridge.mavlink.routing import INCOMPAT_SIGNED, MAGIC_V2, SIGNATURE_LEN
+from gcs_bridge.mavlink.signing import Signing, Verdict, carries_key, checkpoint_all, mark_signed
 from gcs_bridge.mavlink.telemetry import (
     DEFAULT_HOME,
     GCS_RATES_HZ,
@@ -92,12 +97,35 @@ MAX_DATAGRAM = 65535
 # IPv4/UDP headers and room for tunnels, so a bundle is never fragmented on the way.
 # A MAVLink 2 frame is at most 280 bytes, so any frame fits.
 MAX_BUNDLE_BYTES = 1400
-MAX_DATAGRAMS_PER_POLL = 256   # bound the input work of one poll (all sockets together) under a flood
+MAX_DATAGRAMS_PER_POLL = 2048  # datagrams one poll reads (sorts), all sockets together
+# Input work (reading, sorting, decoding, the services) may take this share of the
+# wall clock in CPU time, in bursts of at most INPUT_BURST_S: what is left waits in the queues
+# or the socket (where, past its buffer, the kernel drops and counts it). So even
+# a flood faster than the sort keeps the loop in real time, catching up included.
+INPUT_SHARE = 0.5
+INPUT_BURST_S = 0.002
+TAKE_CHUNK = 4                 # frames decoded between looks at the work clock
 MAX_PEERS = 16                 # per link; least recently heard is dropped beyond this
 FD_HEADROOM = 64               # file descriptors a swarm process needs besides its sockets (zenoh, logs, epoll)
 
 
 Address = tuple[str, int]
+
+
+# Linux: the kernel's count of datagrams dropped on a socket, as ancillary data of recvmsg.
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if os.name == "posix" else -1)
+_OVERFLOW_CMSG_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def _enable_overflow_count(sock: socket.socket) -> bool:
+    """Ask for SO_RXQ_OVFL on ``sock``; False where the platform has none."""
+    if SO_RXQ_OVFL < 0 or not _OVERFLOW_CMSG_SPACE or not hasattr(sock, "recvmsg_into"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+    except OSError:
+        return False
+    return True
 
 
 def parse_udp_url(url: str) -> Address:
@@ -145,7 +173,7 @@ class LinkCounters:
     bytes_in: int = 0
     datagrams_decoded: int = 0   # handed to the parser (not those holding only foreign frames)
     frames_in: int = 0
-    bad_in: int = 0          # bad frames, truncated tails, unknown messages
+    bad_in: int = 0          # bad frames, truncated tails, unknown messages (intake.DropReason: as of the last read)
     foreign_in: int = 0      # frames for another system, dropped undecoded (routing, not an error)
     frames_out: int = 0
     datagrams_out: int = 0   # sendto calls that succeeded (a bundle of frames each)
@@ -172,10 +200,13 @@ class UdpLink:
         wall_clock: Callable[[], float] = time.time,
         signing: Signing | None = None,
         link_id: int = 0,
+        frame_filter: FrameFilter | None = None,
     ) -> None:
         """``signing``: the vehicle's signing state, shared by its links (each
         with its own ``link_id``); while it has a key, frames out are signed and
-        frames in are screened."""
+        frames in are screened: unsigned ones in the intake's sort (the link's
+        frame filter, unless ``frame_filter`` replaces it), signatures and
+        replays before the decode (:meth:`_decode`)."""
         host, port = plan.bind
         if port in RESERVED_PORTS:
             raise ValueError(f"link {plan.name}: port {port} belongs to the ground station/API client; bind another")
@@ -195,7 +226,14 @@ class UdpLink:
         self.link_id = link_id
         # frames, sequence numbers (and signatures) of everything this link sends
         self.framer = Framer(sysid, compid, signing=signing, link_id=link_id)
-        self._parsers: dict[Address, mavlink2.MAVLink] = {}
+        self._decoder = mavlink2.MAVLink(None, 0, 0)        # decodes the frames the intake serves
+        self._decoder.robust_parsing = True
+        if frame_filter is None and signing is not None:
+            frame_filter = self._unsigned_filter
+        self.intake = Intake(sysid, frame_filter=frame_filter)
+        self._buf = bytearray(MAX_DATAGRAM)                 # every datagram is read into this one buffer
+        self._overflow_option = _enable_overflow_count(self._sock)
+        self._kernel_drops = 0                              # the socket's drop count as last read
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self._tlog = tlog
         self._wall_clock = wall_clock
@@ -207,76 +245,152 @@ class UdpLink:
 
     # ---- receive -------------------------------------------------------------
 
-    def _parser(self, addr: Address) -> mavlink2.MAVLink:
-        parser = self._parsers.get(addr)
-        if parser is None:
-            if len(self._parsers) >= 4 * MAX_PEERS:   # random sources must not grow memory
-                self._parsers.clear()
-            parser = mavlink2.MAVLink(None, 0, 0)
-            parser.robust_parsing = True
-            self._parsers[addr] = parser
-        return parser
-
-    def parse_datagram(self, data: bytes, addr: Address) -> tuple[list[mavlink2.MAVLink_message], int]:
-        """Whole frames of one datagram, and how many bad pieces it held."""
-        parser = self._parser(addr)
-        bad = 0
-        good: list[mavlink2.MAVLink_message] = []
-        try:
-            msgs = parser.parse_buffer(data) or []
-        except Exception:   # robust parsing should not raise; if it does, the datagram is bad
-            msgs, bad = [], 1
-        for m in msgs:
-            kind = m.get_type()
-            if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):
-                bad += 1
-            else:
-                good.append(m)
-        if parser.buf_len() > 0:   # a truncated frame at the end: drop it, do not carry it over
-            bad += 1
-        parser.buf = bytearray()
-        parser.buf_index = 0
-        parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        return good, bad
-
-    def receive(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL) -> tuple[list[tuple[Address, mavlink2.MAVLink_message]], int]:
-        out: list[tuple[Address, mavlink2.MAVLink_message]] = []
-        bad_total = 0
-        for _ in range(max_datagrams):
+    def read(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL, deadline: float | None = None,
+             clock: Callable[[], float] = time.thread_time) -> int:
+        """The cheap stage (:mod:`gcs_bridge.mavlink.intake`): read what the socket
+        holds, at most ``max_datagrams`` and (checked every few datagrams) until
+        ``clock()`` passes ``deadline``; sort each datagram into the intake's
+        per-peer queues. Returns how many datagrams were read. The first read of
+        each call also collects the kernel's count of datagrams it dropped on this
+        socket (SO_RXQ_OVFL). The kernel stamps that count on each datagram as it
+        queues it, so drops are counted once a datagram queued after them is read:
+        late by at most one socket buffer, never lost."""
+        sock, buf, intake, c = self._sock, self._buf, self.intake, self.counters
+        sort, recv_into = intake.sort, sock.recvfrom_into
+        count = got = 0
+        if max_datagrams > 0 and self._overflow_option:
             try:
-                data, addr = self._sock.recvfrom(MAX_DATAGRAM)
+                n, ancillary, _, addr = sock.recvmsg_into([buf], _OVERFLOW_CMSG_SPACE)
+            except (BlockingIOError, InterruptedError):
+                return 0
+            except OSError:
+                c.receive_errors += 1
+                return 0
+            for level, kind, value in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                    total = int.from_bytes(value[:4], "little")
+                    intake.note_kernel_drops((total - self._kernel_drops) & 0xFFFFFFFF)
+                    self._kernel_drops = total
+            count = got = 1
+            c.bytes_in += n
+            if sort(buf, n, addr):
+                c.datagrams_decoded += 1
+        while count < max_datagrams:
+            try:
+                n, addr = recv_into(buf)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
-                self.counters.receive_errors += 1
+                c.receive_errors += 1
+                count += 1
                 continue
-            self.counters.datagrams_in += 1
-            self.counters.bytes_in += len(data)
-            data, foreign = drop_foreign_frames(data, self.sysid)
-            if foreign:
-                self.counters.foreign_in += foreign
-                if not data:
-                    continue
-            signing = self.signing if self.signing is not None and self.signing.key is not None else None
-            if signing is not None:       # signing on: rejects go before any decode or tlog write
-                data, unframed = screen_into(data, signing, self.counters)
-                bad_total += unframed
-                if not data:
-                    continue
-            self.counters.datagrams_decoded += 1
-            msgs, bad = self.parse_datagram(data, addr)
-            bad_total += bad
-            if msgs:
-                self._remember(addr)
-                for m in msgs:
-                    if signing is not None:
-                        mark_signed(m)      # get_signed(): verified with the vehicle's key
-                    if self._tlog is not None and not carries_key(m):
-                        self._tlog.write(m.get_msgbuf(), self._wall_clock())
-                    out.append((addr, m))
+            count += 1
+            got += 1
+            c.bytes_in += n
+            if sort(buf, n, addr):
+                c.datagrams_decoded += 1
+            if deadline is not None and not count & 31 and clock() > deadline:
+                break
+        c.datagrams_in += got
+        drops = intake.drops
+        c.foreign_in = drops[DropReason.FOREIGN]
+        c.bad_in = drops.corrupted + drops[DropReason.UNKNOWN_MESSAGE]
+        return count
+
+    def take(self, now_s: float | None = None, deadline: float | None = None,
+             clock: Callable[[], float] = time.thread_time) -> list[tuple[Address, mavlink2.MAVLink_message]]:
+        """The costly stage: decode what the intake serves now (round-robin over
+        peers, within this control period's budget, and until ``clock()`` passes
+        ``deadline`` if one is given; ``now_s`` None: everything queued), write
+        it to the tlog, remember its senders."""
+        intake = self.intake
+        if not intake.has_waiting():
+            return []
+        if now_s is None:
+            return self._decode(intake.drain())
+        if deadline is None:
+            return self._decode(intake.serve(now_s))
+        out: list[tuple[Address, mavlink2.MAVLink_message]] = []
+        while clock() <= deadline:
+            frames = intake.serve(now_s, TAKE_CHUNK)
+            if not frames:
+                break
+            out += self._decode(frames)
+        return out
+
+    def _decode(self, frames: list[tuple[Address, bytes]]) -> list[tuple[Address, mavlink2.MAVLink_message]]:
+        out: list[tuple[Address, mavlink2.MAVLink_message]] = []
+        decode, tlog = self._decoder.decode, self._tlog
+        drops = self.intake.drops.counts
+        signing = self.signing if self.signing is not None and self.signing.key is not None else None
+        for addr, frame in frames:
+            if signing is not None and not self._signature_holds(frame, signing):
+                drops[DropReason.REJECTED] += 1     # wrong key or replayed: before any decode or tlog write
+                continue
+            try:
+                msg = decode(bytearray(frame))
+            except Exception:   # passed the sort, yet pymavlink refuses it: counted, never raised
+                drops[DropReason.UNDECODABLE] += 1
+                continue
+            if signing is not None:
+                mark_signed(msg)                    # get_signed(): verified with the vehicle's key
+            if tlog is not None and not carries_key(msg):
+                tlog.write(frame, self._wall_clock())
+            self._remember(addr)
+            out.append((addr, msg))
         self.counters.frames_in += len(out)
-        self.counters.bad_in += bad_total
-        return out, bad_total
+        self.counters.bad_in = self.intake.drops.corrupted + self.intake.drops[DropReason.UNKNOWN_MESSAGE]
+        return out
+
+    def _unsigned_filter(self, frame: bytes, addr: Address) -> DropReason | None:
+        """The intake's frame filter while signing has a key: an unsigned frame
+        (or MAVLink 1) not on PX4's allow-list is rejected here, in the cheap
+        stage. A signed frame passes: its signature (a hash) is checked before
+        its decode, within the per-peer budget (:meth:`_signature_holds`)."""
+        signing = self.signing
+        if signing is None or signing.key is None or (frame[0] == MAGIC_V2 and frame[2] & INCOMPAT_SIGNED):
+            return None
+        if signing.check(frame) is Verdict.ALLOWED_UNSIGNED:
+            return None
+        self.counters.unsigned_in += 1
+        return DropReason.REJECTED
+
+    def _signature_holds(self, frame: bytes, signing: Signing) -> bool:
+        """A signed frame's signature and timestamp (an unsigned one was judged
+        by :meth:`_unsigned_filter`); a reject is counted by its reason."""
+        if frame[0] != MAGIC_V2 or not frame[2] & INCOMPAT_SIGNED:
+            return True
+        verdict = signing.check(frame)
+        if verdict is Verdict.SIGNED:
+            return True
+        if verdict is Verdict.REPLAYED:
+            self.counters.replayed_in += 1
+        else:
+            self.counters.badsig_in += 1
+        return False
+
+    def parse_datagram(self, data: bytes, addr: Address) -> tuple[list[mavlink2.MAVLink_message], int]:
+        """Whole frames of one datagram for this system, and how many bad pieces it
+        held (the sort's reasons but ``foreign``; nothing is queued or counted)."""
+        drops = [0] * len(DropReason)
+        spans = sort_frames(data, len(data), self.sysid, drops)
+        msgs = []
+        for start, end in spans:
+            try:
+                msgs.append(self._decoder.decode(bytearray(data[start:end])))
+            except Exception:
+                drops[DropReason.UNDECODABLE] += 1
+        return msgs, sum(drops) - drops[DropReason.FOREIGN]
+
+    def receive(self, max_datagrams: int = MAX_DATAGRAMS_PER_POLL) -> tuple[list[tuple[Address, mavlink2.MAVLink_message]], int]:
+        """Read (at most max_datagrams) and decode everything queued, without the
+        per-period budget: for scripts and tests that drive a link by hand. The
+        second value is how many corrupted or unknown pieces this call dropped."""
+        drops = self.intake.drops
+        before = drops.corrupted + drops[DropReason.UNKNOWN_MESSAGE]
+        self.read(max_datagrams)
+        out = self.take(None)
+        return out, drops.corrupted + drops[DropReason.UNKNOWN_MESSAGE] - before
 
     def _remember(self, addr: Address) -> None:
         if addr == self.destination:
@@ -519,8 +633,9 @@ class VehicleEndpoint:
             for link_id, plan in enumerate(plans):
                 links.append(UdpLink(plan, sysid=ctx.sysid, compid=ctx.compid, tlog=tlog,
                                      signing=signing, link_id=link_id))
+            # SYS_STATUS reports what all the vehicle's links dropped before decoding
             node = MavlinkNode(vehicle, ctx, {p.name: p.rates_hz for p in plans}, messages=messages, shared=shared,
-                               signing=signing)
+                               signing=signing, drops=DropTotals([link.intake.drops for link in links]))
             if rate_cap_hz is not None:
                 node.cap_stream_rates(rate_cap_hz)
             return cls(vehicle, node, links, tlog=tlog)
@@ -556,22 +671,17 @@ class VehicleEndpoint:
             return True
         return False
 
-    def receive(self, link: UdpLink, now_s: float, max_datagrams: int) -> int:
-        """Handle what one of this endpoint's links has (at most max_datagrams);
-        returns how many datagrams that took from the socket. The replies to
-        all of it leave together, after it."""
-        c = link.counters
-        before = c.datagrams_in + c.receive_errors
-        rejected_before = c.signing_rejected
-        messages, bad = link.receive(max_datagrams)
-        if bad:
-            self.node.note_bad_frames(bad)
-        if c.signing_rejected != rejected_before:
-            self.node.note_rejected_frames(c.signing_rejected - rejected_before)
+    def serve(self, link: UdpLink, now_s: float, deadline: float | None = None,
+              clock: Callable[[], float] = time.thread_time) -> bool:
+        """The costly stage of one link: decode and handle this control period's
+        share of its queued frames (intake.Intake.serve; until ``clock()``
+        passes ``deadline``, if given); the replies to all of it leave
+        together, after it. Whether anything was handled."""
+        messages = link.take(now_s, deadline, clock)
         for addr, msg in messages:
             self._queue(self.node.handle(msg, now_s, Peer(link.name, addr)))
         self.flush()
-        return c.datagrams_in + c.receive_errors - before
+        return bool(messages)
 
     def deliver(self, outgoing: list[Outgoing]) -> None:
         """Send ``outgoing`` now (each to whom its ``to`` says)."""
@@ -665,9 +775,14 @@ class MavlinkBridge:
     vehicle itself; for a swarm, the batch that steps them all).
     """
 
-    def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet_streams: FleetStreams | None = None) -> None:
+    def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet_streams: FleetStreams | None = None,
+                 *, work_clock: Callable[[], float] | None = time.thread_time) -> None:
         """``fleet_streams``: the batch encoder of the endpoints' shared schedules
-        (open_swarm builds it for the vehicles of one fleet)."""
+        (open_swarm builds it for the vehicles of one fleet). ``work_clock``:
+        what measures the input work against its share of the wall
+        (INPUT_SHARE): this thread's CPU time, so that time the scheduler gives
+        to other processes is not charged to input; None: no such bound, only
+        the per-period frame budget (deterministic tests)."""
         if not endpoints:
             raise ValueError("a bridge needs at least one vehicle endpoint")
         self.endpoints = list(endpoints)
@@ -682,7 +797,12 @@ class MavlinkBridge:
         # endpoints that ran timers or had input.
         self._known: list[object] = [_UNKNOWN] * len(self.endpoints)
         self._heap: list[tuple[float, int]] = []
-        self._next_first = 0            # where the next poll starts serving ready sockets
+        self._next_first = 0            # where the next poll starts reading ready sockets
+        self._waiting: dict[tuple[int, UdpLink], None] = {}   # links with frames queued, in serving order
+        self._backlog_s: float | None = None   # when their next share is due (the next control period)
+        self._work = work_clock                # measures the input work (INPUT_SHARE)
+        self._tokens_s = INPUT_BURST_S         # CPU time input work may still take now
+        self._tokens_at = time.monotonic()     # when the allowance was last refilled (wall)
         for i in range(len(self.endpoints)):
             self._refresh(i)
 
@@ -697,14 +817,16 @@ class MavlinkBridge:
         messages: MessageCache | None = None,
         rate_cap_hz: float | None = None,
         signing: Signing | None = None,
+        work_clock: Callable[[], float] | None = time.thread_time,
     ) -> MavlinkBridge:
         """The bridge of one vehicle (``mavquad run``); see VehicleEndpoint.open."""
         return cls([VehicleEndpoint.open(vehicle, ctx, plans, tlog=tlog, messages=messages, rate_cap_hz=rate_cap_hz,
-                                         signing=signing)])
+                                         signing=signing)], work_clock=work_clock)
 
     @classmethod
     def open_swarm(cls, members: Iterable[SwarmMember], *, rate_cap_hz: float | None = None,
-                   batch: bool | None = None) -> MavlinkBridge:
+                   batch: bool | None = None,
+                   work_clock: Callable[[], float] | None = time.thread_time) -> MavlinkBridge:
         """One bridge for many vehicles: raises the open-file limit as far as
         needed (and allowed), binds every link, and on any failure closes what
         it opened and re-raises.
@@ -731,7 +853,7 @@ class MavlinkBridge:
             streams = None
             if schedules:
                 streams = FleetStreams(members[0].vehicle.fleet, endpoints, {n: s.schedule for n, s in schedules.items()})
-            return cls(endpoints, streams)
+            return cls(endpoints, streams, work_clock=work_clock)
         except BaseException:
             for endpoint in endpoints:
                 endpoint.close()
@@ -769,6 +891,9 @@ class MavlinkBridge:
         while heap and known[heap[0][1]] != heap[0][0]:
             heapq.heappop(heap)
         first = heap[0][0] if heap else None
+        backlog = self._backlog_s
+        if backlog is not None and (first is None or backlog < first):
+            first = backlog
         if self.fleet_streams is not None:
             shared = self.fleet_streams.deadline()
             if shared is not None and (first is None or shared < first):
@@ -798,8 +923,27 @@ class MavlinkBridge:
         for i in due:
             endpoints[i].flush()
             self._refresh(i)
+        if self._backlog_s is not None and self._backlog_s <= limit:
+            if self._input_wait() > 0.0:      # no input work left for now: look again next period
+                self._backlog_s = min(link.intake.next_period_s(now) for _, link in self._waiting)
+            else:
+                work = self._work
+                started = None if work is None else work()
+                self._serve(now, None if started is None else started + self._tokens_s)
+                if started is not None:
+                    self._spend(started)
 
     def poll(self, sim, timeout_s: float) -> bool:
+        """Read every ready socket (the cheap stage, at most MAX_DATAGRAMS_PER_POLL
+        datagrams), then serve each link's share of the costly work; frames
+        beyond a link's share wait for the next control period (``deadline``).
+        All of it within the input work's share of the wall (INPUT_SHARE): with
+        none left, wait for it (at most ``timeout_s``) instead of reading."""
+        wait = self._input_wait()
+        if wait > 0.0:
+            if timeout_s > 0.0:
+                time.sleep(min(timeout_s, wait))
+            return False
         try:
             ready = self._selector.select(max(0.0, timeout_s))
         except InterruptedError:
@@ -807,24 +951,65 @@ class MavlinkBridge:
         if not ready:
             return False
         now = sim.time_s
+        work = self._work
+        started = None if work is None else work()
+        deadline = None if started is None else started + self._tokens_s
         budget = MAX_DATAGRAMS_PER_POLL
-        share = max(1, budget // len(ready))
         first = self._next_first % len(ready)
-        touched: dict[int, None] = {}
+        waiting = self._waiting
         served = 0
         for k in range(len(ready)):
-            if budget <= 0:
+            if budget <= 0 or (k and deadline is not None and work() > deadline):
                 break
             i, link = ready[(first + k) % len(ready)][0].data
-            budget -= self.endpoints[i].receive(link, now, min(share, budget))
-            touched[i] = None
+            budget -= link.read(budget, deadline, work)
+            if link.intake.has_waiting():
+                waiting[(i, link)] = None
             served += 1
-        # a flood that used the whole budget: the sockets not served go first next time
+        # a flood that used the whole budget: the sockets not read go first next time
         self._next_first = first + served
+        self._serve(now, deadline)
+        if started is not None:
+            self._spend(started)
+        return True
+
+    def _input_wait(self) -> float:
+        """Refill the input work's allowance; how long (wall) until some is back."""
+        if self._work is None:
+            return 0.0
+        now = time.monotonic()
+        self._tokens_s = min(INPUT_BURST_S, self._tokens_s + (now - self._tokens_at) * INPUT_SHARE)
+        self._tokens_at = now
+        if self._tokens_s > 0.0:
+            return 0.0
+        # out of it: wait until half a burst is back, not for a sliver (each wake-up costs too)
+        return (0.5 * INPUT_BURST_S - self._tokens_s) / INPUT_SHARE
+
+    def _spend(self, started: float) -> None:
+        """Input work began at ``started`` (work clock): take its CPU time from the
+        allowance (which wall time refills at INPUT_SHARE)."""
+        self._tokens_s -= self._work() - started
+
+    def _serve(self, now: float, deadline: float | None = None) -> None:
+        """The costly stage of every link with frames waiting (until the work
+        clock passes ``deadline``), then their events."""
+        waiting = self._waiting
+        touched: dict[int, None] = {}
+        work = self._work
+        for key in list(waiting):
+            if deadline is not None and work() > deadline:
+                break
+            i, link = key
+            self.endpoints[i].serve(link, now, deadline, work)
+            touched[i] = None
+            if not link.intake.has_waiting():
+                del waiting[key]
+            else:                         # the next serve starts with the link after it
+                waiting[key] = waiting.pop(key)
+        self._backlog_s = min((link.intake.next_period_s(now) for _, link in waiting), default=None)
         for i in touched:
             self.endpoints[i].send_events()
             self._refresh(i)
-        return True
 
     def close(self) -> None:
         self._selector.close()
@@ -836,17 +1021,24 @@ class MavlinkBridge:
         """The counters of every vehicle and link, summed (the summary line's figures)."""
         nodes = [e.node for e in self.endpoints]
         links = [link for e in self.endpoints for link in e.links.values()]
+        drops = DropTotals([link.intake.drops for link in links])
         return {
             "in": sum(n.counters.received for n in nodes),
-            "bad": sum(n.counters.bad_frames for n in nodes),
-            "unknown": sum(n.counters.unknown_messages for n in nodes),
-            "foreign": sum(link.counters.foreign_in for link in links),
+            "bad": sum(n.counters.bad_frames for n in nodes) + drops.corrupted,
+            "unknown": sum(n.counters.unknown_messages for n in nodes) + drops[DropReason.UNKNOWN_MESSAGE],
+            "foreign": drops[DropReason.FOREIGN],
             "out": sum(link.counters.frames_out for link in links),
             "send_errors": sum(link.counters.send_errors for link in links),
             "sig_rejected": sum(link.counters.signing_rejected for link in links),
             "commands": sum(n.commands.counters.received for n in nodes),
             "setpoints": sum(n.offboard.counters.accepted for n in nodes),
             "setpoints_rejected": sum(n.offboard.counters.rejected for n in nodes),
+            # input dropped before decoding, by reason (intake.DropReason)
+            "bad_magic": drops[DropReason.BAD_MAGIC],
+            "bad_length": drops[DropReason.BAD_LENGTH],
+            "bad_crc": drops[DropReason.BAD_CRC],
+            "shed": drops[DropReason.SHED],
+            "kernel_drops": drops[DropReason.KERNEL],
         }
 
     def summary(self) -> str:

@@ -37,6 +37,7 @@ from gcs_bridge.mavlink.component_messages import MAVLINK_MSG_ID_COMPONENT_INFOR
 from gcs_bridge.mavlink.component_metadata import metadata_for
 from gcs_bridge.mavlink.ftp import FtpService
 from gcs_bridge.mavlink.gcs_link import GcsLinkMonitor
+from gcs_bridge.mavlink.intake import DropCounts, DropReason, DropTotals
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.home_frame import HomeFrame
 from gcs_bridge.mavlink.mission_start import MissionStartCommand
@@ -144,13 +145,15 @@ class MavlinkNode:
         param_period_s: float = 0.002,
         messages: MessageCache | None = None,
         shared: Mapping[str, SharedSchedule] | None = None,
+        drops: DropCounts | DropTotals | None = None,
         signing: Signing | None = None,
     ) -> None:
         """``signing``: the vehicle's MAVLink 2 signing state, which its links
         share (SETUP_SIGNING changes it). ``messages``: a cache shared with the vehicle's other senders (the zenoh
         mirror), built on this same ``ctx``; by default the node has its own.
         ``shared``: per link name, a schedule shared with other vehicles (whose
-        streams someone else sends; see the module docstring)."""
+        streams someone else sends; see the module docstring).
+        ``drops``: what the vehicle's links dropped before decoding (intake), for SYS_STATUS."""
         if messages is not None and messages.ctx != ctx:
             raise ValueError("the shared MessageCache must be built on the node's TelemetryContext")
         self.vehicle = vehicle
@@ -186,6 +189,7 @@ class MavlinkNode:
         self.setup_signing = SetupSigningService(self.signing, ctx.sysid, ctx.compid, self.texts)
         self.gcs_link = GcsLinkMonitor(vehicle, vouches_for=self.signing.vouches_for)
         self.counters = NodeCounters()
+        self.drops = DropCounts() if drops is None else drops
 
     def cap_stream_rates(self, max_hz: float, now_s: float = 0.0) -> None:
         """Cap every stream of every link at ``max_hz`` (StreamScheduler.cap_rates)."""
@@ -203,7 +207,18 @@ class MavlinkNode:
         self.counters.signing_rejected += n
 
     def comm_stats(self) -> CommStats:
-        return CommStats.from_counts(self.counters.errors, self.counters.received)
+        return CommStats.from_counts(*self.comm_counts())
+
+    def comm_counts(self) -> tuple[int, int, int, tuple[int, int, int, int]]:
+        """CommStats.from_counts's arguments: errors (corrupted, unknown or
+        rejected by signing, before or after the decode), frames handled,
+        everything dropped, and
+        errors_count1..4 (bad CRC, shed by the input bound, kernel socket drops,
+        rejected by the links' frame filter)."""
+        c, d = self.counters, self.drops
+        errors = c.errors + d.corrupted + d[DropReason.UNKNOWN_MESSAGE] + d[DropReason.REJECTED]
+        return errors, c.received, c.errors + d.dropped, (
+            d[DropReason.BAD_CRC], d[DropReason.SHED], d[DropReason.KERNEL], d[DropReason.REJECTED])
 
     # ---- input ----------------------------------------------------------------
 
