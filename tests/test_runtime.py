@@ -6,7 +6,7 @@ import struct
 import pytest
 
 from vehicle.interface import Arm, FlightMode, SetMode, Setpoint, SetpointCommand, Takeoff
-from vehicle.runtime import MAX_CATCH_UP_S, Runtime
+from vehicle.runtime import MAX_CATCH_UP_S, Runtime, describe_stall
 from vehicle.sim import Vehicle, Wind
 
 
@@ -118,10 +118,18 @@ def test_short_stall_is_caught_up_with_fixed_steps():
 def test_long_stall_re_anchors_and_is_counted():
     clock = FakeClock()
     v = Vehicle()
+    told = []
     stats = Runtime(v, [AdvancingPort(clock, 0.5, MAX_CATCH_UP_S + 4.0)], speed=1.0, duration_s=2.0,
-                    clock=clock).run()
+                    clock=clock, on_stall=lambda *stall: told.append(stall)).run()
     assert stats.stalls == 1
     assert stats.sim_time_s == pytest.approx(2.0)
+    # told at once: when, how far behind, and that one blocked wait (not slow steps) caused it
+    [(sim_s, behind_s, gap_s)] = told
+    assert sim_s == pytest.approx(0.5, abs=0.01)
+    assert behind_s == pytest.approx(MAX_CATCH_UP_S + 4.0, abs=0.05)
+    assert gap_s == pytest.approx(MAX_CATCH_UP_S + 4.0, abs=0.05)
+    assert stats.max_gap_s == pytest.approx(gap_s)
+    assert describe_stall(0.5, 5.0, 5.0) == "5.00 s behind at 0.5 s simulated, re-anchored (longest gap 5000 ms)"
 
 
 def test_speed_must_be_positive():

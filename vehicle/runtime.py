@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -62,6 +63,7 @@ class RuntimeStats:
     steps: int
     stalls: int              # times the loop fell more than MAX_CATCH_UP_S behind and re-anchored
     max_lag_s: float         # worst lateness of a physics step behind its deadline (wall)
+    max_gap_s: float = 0.0   # longest wall time between two looks at the clock: one batch of steps, timers and input
 
     @property
     def realtime_factor(self) -> float:
@@ -72,11 +74,22 @@ class RuntimeStats:
         return self.cpu_time_s / self.wall_time_s if self.wall_time_s > 0 else 0.0
 
 
+def describe_stall(sim_time_s: float, behind_s: float, gap_s: float) -> str:
+    """One line for a user about a stall that ``on_stall`` reported."""
+    return (f"{behind_s:.2f} s behind at {sim_time_s:.1f} s simulated, re-anchored "
+            f"(longest gap {1e3 * gap_s:.0f} ms)")
+
+
 class Runtime:
     """Runs a vehicle and its ports until stopped or until duration_s of sim time."""
 
     def __init__(self, vehicle: Vehicle, ports: list[Port], *, speed: float | None = 1.0,
-                 duration_s: float | None = None, clock: Clock = time.monotonic) -> None:
+                 duration_s: float | None = None, clock: Clock = time.monotonic,
+                 on_stall: Callable[[float, float, float], None] | None = None) -> None:
+        """``on_stall(sim_time_s, behind_s, gap_s)`` is told of each stall as it
+        happens: how far behind the loop was, and the longest single gap between
+        its looks at the clock since the last stall (one long gap: the process was
+        blocked or not scheduled; many short ones: it could not keep up)."""
         if speed is not None and not speed > 0.0:
             raise ValueError(f"speed must be positive or None (as fast as possible), got {speed}")
         self.vehicle = vehicle
@@ -84,6 +97,7 @@ class Runtime:
         self.speed = speed
         self.duration_s = duration_s
         self.clock = clock
+        self.on_stall = on_stall
         self._stop = False
 
     def request_stop(self) -> None:
@@ -112,6 +126,8 @@ class Runtime:
         anchor_wall, anchor_step = wall0, v.steps
         stalls = 0
         max_lag = 0.0
+        max_gap = gap_since_stall = 0.0
+        last_look = wall0
         self._run_timers()
         # deadlines move only when timers run or input arrives: ask again only then
         next_deadline = self._next_deadline()
@@ -120,11 +136,19 @@ class Runtime:
                 target = v.steps + max(1, round(FREE_RUN_POLL_S / dt))
             else:
                 now = self.clock()
+                gap = now - last_look
+                last_look = now
+                if gap > gap_since_stall:
+                    gap_since_stall = gap
+                    max_gap = max(max_gap, gap)
                 # (+1e-6 step: wall times computed from step counts must map back to them)
                 due = anchor_step + int((now - anchor_wall) * self.speed / dt + 1e-6)
                 behind_s = (due - v.steps) * dt / self.speed
                 if behind_s > MAX_CATCH_UP_S:
                     stalls += 1
+                    if self.on_stall is not None:
+                        self.on_stall(v.time_s, behind_s, gap_since_stall)
+                    gap_since_stall = 0.0
                     anchor_wall, anchor_step = now, v.steps
                     due = v.steps
                 elif due > v.steps:
@@ -172,4 +196,5 @@ class Runtime:
             if arrived:
                 next_deadline = self._next_deadline()
         wall = self.clock() - wall0
-        return RuntimeStats(v.time_s - step0 * dt, wall, time.process_time() - cpu0, v.steps - step0, stalls, max_lag)
+        return RuntimeStats(v.time_s - step0 * dt, wall, time.process_time() - cpu0, v.steps - step0, stalls, max_lag,
+                            max_gap)

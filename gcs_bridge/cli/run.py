@@ -230,7 +230,8 @@ def run_command(args: argparse.Namespace) -> int:
 
     # show the real bound ports (--out links bind an ephemeral one)
     plans = [dataclasses.replace(p, bind=bridge.links[p.name].bound) for p in plans]
-    runtime = Runtime(vehicle, ports, speed=args.speed, duration_s=args.duration)
+    runtime = Runtime(vehicle, ports, speed=args.speed, duration_s=args.duration,
+                      on_stall=lambda *stall: print(f"mavquad: {describe_stall(*stall)}", file=sys.stderr, flush=True))
 
     def stop(signum, frame):
         runtime.request_stop()

@@ -109,7 +109,7 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
     from gcs_bridge.mavlink.signing import swarm_signings
     from vehicle.airframe import DEFAULT_AIRFRAME, load_airframe
     from vehicle.fleet import Fleet
-    from vehicle.runtime import Runtime
+    from vehicle.runtime import Runtime, describe_stall
 
     instances: list[int] = spec["instances"]
     worker = spec["worker"]
@@ -157,7 +157,11 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
             mirror = None
     signalled = _stop_on_signals()
     stop_port = StopPort(lambda: should_stop() or bool(signalled))
-    runtime = Runtime(fleet, [*ports, stop_port], speed=spec["speed"], duration_s=spec["duration_s"])
+    def stalled(sim_s: float, behind_s: float, gap_s: float) -> None:
+        emit({"kind": "log", "text": f"worker {worker}: {describe_stall(sim_s, behind_s, gap_s)}"})
+
+    runtime = Runtime(fleet, [*ports, stop_port], speed=spec["speed"], duration_s=spec["duration_s"],
+                      on_stall=stalled)
     stop_port.runtime_stop = runtime.request_stop
     vehicles = []
     for k, instance in enumerate(instances):
@@ -185,7 +189,7 @@ def swarm_worker(spec: dict, emit: Callable[[dict], None], should_stop: Callable
     return {
         "worker": worker, "vehicles": len(instances), "host": host,
         "sim_s": stats.sim_time_s, "wall_s": stats.wall_time_s, "cpu_s": stats.cpu_time_s,
-        "stalls": stats.stalls, "max_lag_s": stats.max_lag_s, "steps": stats.steps,
+        "stalls": stats.stalls, "max_lag_s": stats.max_lag_s, "max_gap_s": stats.max_gap_s, "steps": stats.steps,
         "run_wall_s": time.monotonic() - t0, "mavlink": counters, "decisions": fleet.decisions,
         "params_saves": saver.stats.saves if saver is not None else 0,
     }
