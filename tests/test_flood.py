@@ -121,7 +121,7 @@ def test_a_good_clients_setpoints_are_all_served_in_the_period_a_flood_arrives()
 
 def test_many_flooding_peers_together_get_no_more_than_the_periods_budget():
     intake = Intake(1)
-    for i in range(20):
+    for i in range(FRAMES_PER_PERIOD + 4):          # more flooders than frames in a period
         for _ in range(10):
             intake.sort(PARAM_READ, len(PARAM_READ), ("127.0.0.1", 43000 + i))
     served = intake.serve(0.0)

@@ -70,7 +70,7 @@ Address = tuple[str, int]
 
 # The default control period (vehicle.sim: 250 Hz): the costly stage's budget renews this often.
 PERIOD_S = 1.0 / 250.0
-FRAMES_PER_PERIOD = 16     # decoded and handled per link and control period: 4 000 frames/s at 1x
+FRAMES_PER_PERIOD = 32     # decoded and handled per link and control period: 8 000 frames/s at 1x, 4 000 a peer
 PER_PEER_FRAMES = 64       # frames one peer may have waiting
 MAX_WAITING_PEERS = 64     # peers with frames waiting, per link
 MAX_BAD_PER_DATAGRAM = 4   # resyncs inside one datagram; the rest of it is one more bad piece
