@@ -46,6 +46,7 @@ from vehicle.interface import (
     Takeoff,
 )
 from vehicle.params import ParamValues
+from vehicle.health_checks import CheckFailure
 from vehicle.prearm import BATTERY_CRITICAL, POSITION_MODES, prearm_failures
 
 MIN_DELAY_S = 0.1      # PX4: COM_FAIL_ACT_T at or below this is no delay
@@ -103,6 +104,7 @@ class FailsafeModes:
         self.crash = CrashDetector()
         self.gcs_lost = False
         self.prearm_ok = True
+        self.checks: tuple[CheckFailure, ...] = ()   # the failing pre-arm checks (vehicle.prearm)
         self._failsafe_flag = False
         self._failsafe_pending: DelayedAction | None = None
         self._descend = False                           # LAND without a position estimate (PX4's Descend)
@@ -111,7 +113,7 @@ class FailsafeModes:
     def health(self) -> Health:
         return Health(gps_ok=self.failures.gps_ok, battery_ok=self.failures.battery_ok,
                       motors_ok=self.failures.motors_ok, prearm_ok=self.prearm_ok, failsafe=self.failsafe_active,
-                      crashed=self.crash.crashed)
+                      crashed=self.crash.crashed, checks=self.checks)
 
     @property
     def failsafe_active(self) -> bool:

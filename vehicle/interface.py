@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from vehicle.geofence import Geofence
 from vehicle.rally import RallyPoint
+
+if TYPE_CHECKING:
+    from vehicle.health_checks import CheckFailure
 
 
 class FlightMode(enum.Enum):
@@ -408,6 +412,7 @@ class Health:
     prearm_ok: bool = True           # every pre-arm check passes (vehicle.prearm)
     failsafe: bool = False           # a failsafe action is in effect
     crashed: bool = False            # a crash was detected (vehicle.crash) since arming
+    checks: tuple[CheckFailure, ...] = ()   # the failing health and arming checks (vehicle.health_checks)
 
 
 @dataclass(frozen=True, slots=True)

@@ -29,7 +29,8 @@ from vehicle.failsafe import FailsafeModes
 from vehicle.geofence import CHECK_PERIOD_S, FenceLimits, FenceMonitor, Geofence, GeofenceAction, areas_containing
 from vehicle.guidance import Guidance, Watch, YawLaw, ZLaw, shape_reference, wake
 from vehicle.landing import TAKEOFF_DETECT_ALT_M, GroundEvent, LandingDetector
-from vehicle.prearm import POSITION_MODES, prearm_failures
+from vehicle.health_checks import can_arm
+from vehicle.prearm import POSITION_MODES, prearm_checks
 from vehicle.interface import (
     Arm,
     Command,
@@ -479,7 +480,8 @@ class FlightModes(FailsafeModes):
         else:
             self.guidance = Guidance(flying=False)
             self.landed_state = LandedState.ON_GROUND if self.landed else LandedState.IN_AIR
-        self.prearm_ok = self.armed or not prearm_failures(self, pv)
+        self.checks = prearm_checks(self, pv)      # also while armed: PX4 reports what may still run
+        self.prearm_ok = self.armed or can_arm(self.checks, self.mode)
         self.watch = self._watch(pv, est)
         self._z_ref_set = self._yaw_ref_set = None
 
