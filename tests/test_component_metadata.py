@@ -14,7 +14,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink import component_messages
-from gcs_bridge.mavlink.component_metadata import GENERAL_PATH, PARAMETERS_PATH, metadata_for
+from gcs_bridge.mavlink.component_metadata import EVENTS_PATH, GENERAL_PATH, PARAMETERS_PATH, metadata_for
 from gcs_bridge.mavlink.crc32 import px4_crc32
 from gcs_bridge.mavlink.node import MavlinkNode, Peer
 from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, TelemetryContext
@@ -48,9 +48,11 @@ def general_document() -> dict:
 def test_general_metadata_validates_and_points_to_the_parameters_with_their_crc():
     doc = general_document()
     assert schema_errors(doc, "general") == []
-    (entry,) = doc["metadataTypes"]
+    entry, events = doc["metadataTypes"]
     assert entry["type"] == 1 and entry["uri"] == "mftp://" + PARAMETERS_PATH
     assert entry["fileCrc"] == px4_crc32(metadata_for().files.file(PARAMETERS_PATH))    # over the .xz, as PX4
+    assert events["type"] == 4 and events["uri"] == "mftp://" + EVENTS_PATH               # COMP_METADATA_TYPE_EVENTS
+    assert events["fileCrc"] == px4_crc32(metadata_for().files.file(EVENTS_PATH))
 
 
 def test_parameter_metadata_validates_except_the_version_qgc_requires():
@@ -107,6 +109,10 @@ def test_the_generated_messages_are_pymavlinks_own_output_of_the_xml(tmp_path):
     # the CRC extras of MAVLink's C headers (MAVLINK_MSG_ID_COMPONENT_*_CRC)
     assert component_messages.MAVLink_component_information_message.crc_extra == 0
     assert component_messages.MAVLink_component_metadata_message.crc_extra == 182
+    assert component_messages.MAVLink_event_message.crc_extra == 160
+    assert component_messages.MAVLink_current_event_sequence_message.crc_extra == 106
+    assert component_messages.MAVLink_request_event_message.crc_extra == 33
+    assert component_messages.MAVLink_response_event_error_message.crc_extra == 77
 
 
 SYSID = 4

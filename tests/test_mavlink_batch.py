@@ -245,6 +245,7 @@ class _Still:
 
 def test_a_link_on_a_shared_schedule_leaves_it_only_for_a_valid_change_of_its_own(make_snapshot):
     from gcs_bridge.mavlink.node import MavlinkNode
+    from gcs_bridge.mavlink.outbox import EVERYONE
     from gcs_bridge.mavlink.telemetry import GCS_RATES_HZ, ONBOARD_RATES_HZ, SharedSchedule
 
     api = SharedSchedule("api", ONBOARD_RATES_HZ, rate_cap_hz=10.0)
@@ -252,7 +253,9 @@ def test_a_link_on_a_shared_schedule_leaves_it_only_for_a_valid_change_of_its_ow
                          {"gcs": GCS_RATES_HZ, "api": ONBOARD_RATES_HZ}, shared={"api": api}) for k in range(2)]
     a, b = nodes
     assert a.links["api"].streams is api.streams and a.links["gcs"].shared is None
-    assert a.deadline() == 0.0 and {o.to.link for o in a.on_timer(0.0, make_snapshot())} == {"gcs"}
+    assert a.deadline() == 0.0
+    streams = [o for o in a.on_timer(0.0, make_snapshot()) if o.to is not EVERYONE]   # (the events go to all links)
+    assert {o.to.link for o in streams} == {"gcs"}
     api.streams.due(0.0)                                    # the batch sends the shared slots
     a.cap_stream_rates(10.0)                                # the cap it already has: still shared
     assert a.links["api"].shared is api and api.version == 0

@@ -234,7 +234,8 @@ def test_param_list_is_complete_consistent_and_paced(node, vehicle):
             link.streams.set_interval(name, -1)
     first = node.handle(wire(mavlink2.MAVLink_param_request_list_message(SYSID, 1)), 1.0, GCS)
     assert 0 < len(first) <= 5                                           # one burst now
-    rest = run_timers(node, 1.0, 2.0, vehicle.snapshot())
+    rest = [o for o in run_timers(node, 1.0, 2.0, vehicle.snapshot())
+            if o.message.get_type() == "PARAM_VALUE"]                  # (the events' 1 Hz sequence goes on)
     values = [o.message for o in first + rest]
     names = vehicle.params.names()
     assert [v.param_index for v in values] == list(range(len(names)))
@@ -242,7 +243,7 @@ def test_param_list_is_complete_consistent_and_paced(node, vehicle):
     assert [v.param_id for v in values] == names
     assert {v.param_type for v in values} == {mavlink2.MAV_PARAM_TYPE_REAL32}
     assert all(o.to == GCS for o in first + rest)
-    assert node.deadline() is None                                       # done
+    assert node.params.deadline() is None                                # done
 
 
 def test_param_read_by_name_and_index(node, vehicle):
@@ -431,7 +432,7 @@ def test_ftp_open_gets_a_nak_file_not_found(node):
 
 
 def test_streams_go_to_their_link_from_one_snapshot(node, make_snapshot):
-    out = node.on_timer(0.0, make_snapshot(time_s=0.0))
+    out = [o for o in node.on_timer(0.0, make_snapshot(time_s=0.0)) if o.to is not EVERYONE]   # (events: all links)
     links = {o.to for o in out}
     assert links == {OnLink("gcs"), OnLink("api")}
     per_link = {name: [o.message.get_type() for o in out if o.to == OnLink(name)] for name in ("gcs", "api")}

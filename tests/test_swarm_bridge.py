@@ -163,7 +163,8 @@ def flown():
 
 
 def sources(received) -> set[tuple[int, int]]:
-    return {(src[1], m.get_srcSystem()) for src, m in received}
+    return {(src[1], m.get_srcSystem()) for src, m in received
+            if not m.get_type().startswith("UNKNOWN_")}     # events (not in pymavlink's common): no header read
 
 
 def test_each_api_stream_arrives_at_its_own_port_from_its_vehicle(flown):

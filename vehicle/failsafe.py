@@ -113,7 +113,7 @@ class FailsafeModes:
     def health(self) -> Health:
         return Health(gps_ok=self.failures.gps_ok, battery_ok=self.failures.battery_ok,
                       motors_ok=self.failures.motors_ok, prearm_ok=self.prearm_ok, failsafe=self.failsafe_active,
-                      crashed=self.crash.crashed, checks=self.checks)
+                      crashed=self.crash.crashed)
 
     @property
     def failsafe_active(self) -> bool:

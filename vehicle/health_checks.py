@@ -9,7 +9,7 @@ in their arming panels (the bridge sends it as PX4's events).
 This module is the one definition of our checks: :class:`Check` lists every
 check the vehicle can fail (with PX4's event name, so the bridge derives PX4's
 event id from it), the checks of :mod:`vehicle.prearm` return
-:class:`CheckFailure` s of them (the snapshot's ``Health.checks``), and the
+:class:`CheckFailure` s of them (the snapshot's ``checks``), and the
 bridge generates the ground station's metadata from this enum.
 Nothing here knows of MAVLink.
 """

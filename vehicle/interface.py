@@ -412,7 +412,6 @@ class Health:
     prearm_ok: bool = True           # every pre-arm check passes (vehicle.prearm)
     failsafe: bool = False           # a failsafe action is in effect
     crashed: bool = False            # a crash was detected (vehicle.crash) since arming
-    checks: tuple[CheckFailure, ...] = ()   # the failing health and arming checks (vehicle.health_checks)
 
 
 @dataclass(frozen=True, slots=True)
@@ -444,6 +443,7 @@ class Snapshot:
     mission: MissionProgress = field(default_factory=MissionProgress)   # AUTO.MISSION's progress
     home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)   # DO_SET_HOME moves it from the origin
     orbit: OrbitStatus | None = None               # while in ORBIT
+    checks: tuple[CheckFailure, ...] = ()          # the failing health and arming checks (vehicle.health_checks)
 
     @property
     def time_boot_ms(self) -> int:

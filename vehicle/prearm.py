@@ -10,7 +10,7 @@ runs (unless forced); a new check is one more function and one line there.
 The flight modes say each failure as STATUSTEXT "Preflight Fail: ..." and
 deny the arming with the first; SYS_STATUS's PREARM_CHECK health bit shows
 whether all pass (what QGroundControl's and MAVSDK's "armable" read), and
-the snapshot's ``Health.checks`` carries the failures themselves (which the
+the snapshot's ``checks`` carries the failures themselves (which the
 bridge reports as PX4's health and arming check events).
 """
 

@@ -258,4 +258,5 @@ def build_snapshot(time_s: float, state, acceleration_ned_mps2, voltages_v, af: 
         mission=modes.mission.progress,
         home_ned_m=modes.home_ned_m,
         orbit=modes.orbit_status,
+        checks=modes.checks,
     )

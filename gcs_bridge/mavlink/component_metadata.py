@@ -1,4 +1,4 @@
-"""Component metadata, as PX4 serves it: what QGroundControl reads to describe parameters.
+"""Component metadata, as PX4 serves it: what QGroundControl reads to describe parameters (and events).
 
 PX4 answers MAV_CMD_REQUEST_MESSAGE for COMPONENT_METADATA (397) and the
 deprecated COMPONENT_INFORMATION (395, which QGC still asks when 397 gets no
@@ -6,7 +6,10 @@ answer) with ``mftp://etc/extras/component_general.json.xz``: the *general*
 metadata, which lists the other metadata files. Its parameter entry points to
 ``mftp://etc/extras/parameters.json.xz`` on the same FTP server. QGC downloads
 both over MAVLink FTP, inflates the xz, and then shows each parameter with its
-description, unit, range, default and named values.
+description, unit, range, default and named values. Its events entry points to
+``mftp://etc/extras/all_events.json.xz``, the events metadata
+(:func:`gcs_bridge.mavlink.health_events.events_metadata`) that QGC's and
+MAVSDK's libevents need to read the health and arming check events.
 
 Both files are generated here from the parameter definitions
 (:data:`vehicle.params.PARAMS`), in the format QGC's CompInfoParam reads
@@ -41,14 +44,17 @@ from gcs_bridge.mavlink.component_messages import (
 )
 from gcs_bridge.mavlink.crc32 import px4_crc32
 from gcs_bridge.mavlink.ftp_files import FileTree
+from gcs_bridge.mavlink.health_events import events_metadata
 from vehicle.params import PARAMS, ParamDef
 
 GENERAL_PATH = "etc/extras/component_general.json.xz"     # PX4's paths, so QGC's caches and logs read alike
 PARAMETERS_PATH = "etc/extras/parameters.json.xz"
+EVENTS_PATH = "etc/extras/all_events.json.xz"          # the health and arming check events (health_events)
 MFTP_SCHEME = "mftp://"
 
 COMP_METADATA_TYPE_GENERAL = 0
 COMP_METADATA_TYPE_PARAMETER = 1
+COMP_METADATA_TYPE_EVENTS = 4
 
 PARAMETER_FILE_VERSION = 1     # QGC's CompInfoParam rejects any other
 GENERAL_FILE_VERSION = 1
@@ -111,13 +117,14 @@ def parameter_metadata(definitions: tuple[ParamDef, ...] = PARAMS) -> dict:
     return {"version": PARAMETER_FILE_VERSION, "parameters": [parameter_entry(p) for p in definitions]}
 
 
-def general_metadata(parameters_crc: int) -> dict:
+def general_metadata(parameters_crc: int, events_crc: int) -> dict:
     return {
         "version": GENERAL_FILE_VERSION,
         "vendorName": "mavquad",
         "modelName": "mavquad virtual quadrotor",
         "metadataTypes": [
             {"type": COMP_METADATA_TYPE_PARAMETER, "uri": MFTP_SCHEME + PARAMETERS_PATH, "fileCrc": parameters_crc},
+            {"type": COMP_METADATA_TYPE_EVENTS, "uri": MFTP_SCHEME + EVENTS_PATH, "fileCrc": events_crc},
         ],
     }
 
@@ -145,6 +152,8 @@ class ComponentMetadata:
     parameters_json: bytes         # uncompressed
     general_crc: int               # COMPONENT_METADATA.file_crc: over general_json
     parameters_crc: int            # the general file's fileCrc: over the .xz bytes
+    events_json: bytes = b""       # uncompressed events metadata (health_events.events_metadata)
+    events_crc: int = 0            # the general file's fileCrc of it: over the .xz bytes
 
     @property
     def general_uri(self) -> str:
@@ -170,6 +179,10 @@ def _build(definitions: tuple[ParamDef, ...]) -> ComponentMetadata:
     parameters_json = _json_bytes(parameter_metadata(definitions))
     parameters_xz = _xz(parameters_json)
     parameters_crc = px4_crc32(parameters_xz)
-    general_json = _json_bytes(general_metadata(parameters_crc))
-    files = FileTree({GENERAL_PATH: _xz(general_json), PARAMETERS_PATH: parameters_xz})
-    return ComponentMetadata(files, general_json, parameters_json, px4_crc32(general_json), parameters_crc)
+    events_json = _json_bytes(events_metadata())
+    events_xz = _xz(events_json)
+    events_crc = px4_crc32(events_xz)
+    general_json = _json_bytes(general_metadata(parameters_crc, events_crc))
+    files = FileTree({GENERAL_PATH: _xz(general_json), PARAMETERS_PATH: parameters_xz, EVENTS_PATH: events_xz})
+    return ComponentMetadata(files, general_json, parameters_json, px4_crc32(general_json), parameters_crc,
+                             events_json, events_crc)

@@ -35,7 +35,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from gcs_bridge.mavlink.commands import CommandService
 from gcs_bridge.mavlink.component_messages import MAVLINK_MSG_ID_COMPONENT_INFORMATION, MAVLINK_MSG_ID_COMPONENT_METADATA
 from gcs_bridge.mavlink.component_metadata import metadata_for
+from gcs_bridge.mavlink.events import EventSender, decode_unknown
 from gcs_bridge.mavlink.ftp import FtpService
+from gcs_bridge.mavlink.health_events import HealthReporter
 from gcs_bridge.mavlink.gcs_link import GcsLinkMonitor
 from gcs_bridge.mavlink.mission import HANDLED as _MISSION_MESSAGES, MissionService
 from gcs_bridge.mavlink.home_frame import HomeFrame
@@ -49,7 +51,7 @@ from gcs_bridge.mavlink.setup_signing import SetupSigningService
 from gcs_bridge.mavlink.signing import Signing
 from gcs_bridge.mavlink.plan_geometry import PlanGeometry
 from gcs_bridge.mavlink.telemetry import CommStats, MessageCache, SharedSchedule, StreamScheduler, TelemetryContext
-from vehicle.interface import Event, Snapshot
+from vehicle.interface import CommandResult, Event, Result, Snapshot
 
 
 @dataclass(frozen=True, slots=True)
@@ -182,6 +184,10 @@ class MavlinkNode:
                                        lambda now_s: metadata.component_metadata(int(now_s * 1000)))
         self.commands.register_message(MAVLINK_MSG_ID_COMPONENT_INFORMATION,
                                        lambda now_s: metadata.component_information(int(now_s * 1000)))
+        # PX4's events: the health and arming checks report (QGC's arming panel, MAVSDK's Events plugin)
+        self.event_sender = EventSender(ctx.sysid, ctx.compid)
+        self.health_report = HealthReporter(self.event_sender)
+        self.commands.register(mavlink2.MAV_CMD_RUN_PREARM_CHECKS, self._run_prearm_checks)
         self.signing = Signing() if signing is None else signing
         self.setup_signing = SetupSigningService(self.signing, ctx.sysid, ctx.compid, self.texts)
         self.gcs_link = GcsLinkMonitor(vehicle, vouches_for=self.signing.vouches_for)
@@ -212,6 +218,8 @@ class MavlinkNode:
         if kind == "BAD_DATA":
             self.counters.bad_frames += 1
             return []
+        if kind.startswith("UNKNOWN_") and (decoded := decode_unknown(msg)) is not None:
+            msg, kind = decoded, decoded.get_type()     # REQUEST_EVENT (not in pymavlink's common)
         if kind.startswith("UNKNOWN_"):
             self.counters.unknown_messages += 1
             return []
@@ -233,6 +241,8 @@ class MavlinkNode:
             out = self.gcs_link.handle(msg, now_s, peer)
         elif kind == "TIMESYNC":
             out = self._timesync(msg, now_s, peer)
+        elif kind == "REQUEST_EVENT":
+            out = [Outgoing(m, OnLink(peer.link)) for m in self.event_sender.handle(msg, now_s)]
         elif kind == "SETUP_SIGNING":
             out = self.setup_signing.handle(msg, now_s, peer, self.vehicle.snapshot().armed)
         else:
@@ -240,6 +250,11 @@ class MavlinkNode:
             out = []
         self.counters.sent += len(out)
         return out
+
+    def _run_prearm_checks(self, args, now_s: float, sender, link) -> tuple[list[Outgoing], CommandResult]:
+        """MAV_CMD_RUN_PREARM_CHECKS: send the health and arming checks report again."""
+        self.health_report.request()
+        return [], CommandResult(Result.ACCEPTED)
 
     def _timesync(self, msg, now_s: float, peer: Peer) -> list[Outgoing]:
         """Answer a TIMESYNC request (tc1 == 0) with our (simulated) clock in ns."""
@@ -256,12 +271,15 @@ class MavlinkNode:
         times += [self.params.deadline(), self.offboard.deadline(), self.mission.deadline(), self.manual.deadline(),
                   self.orbit_status.deadline(), self.ftp.deadline()]
         times.append(self.gcs_link.deadline())
+        times += [self.event_sender.deadline(), self.health_report.deadline()]
         return min((t for t in times if t is not None), default=None)
 
     def on_timer(self, now_s: float, snapshot: Snapshot) -> list[Outgoing]:
         """Everything due at now_s; all streams from the one snapshot (those of
         links on a shared schedule excepted)."""
-        out: list[Outgoing] = []
+        # the events first: with or without a swarm's batch encoder they then precede the streams alike
+        out = [Outgoing(m, EVERYONE) for m in self.health_report.update(snapshot.checks, snapshot.health, now_s)]
+        out.extend(Outgoing(m, EVERYONE) for m in self.event_sender.on_timer(now_s))
         comm: CommStats | None = None
         for link in self.links.values():
             if link.shared is not None:
