@@ -9,7 +9,7 @@ names the problem and the GPS component; arming is denied; with GPS back it can
 arm again and does. Every wait is bounded in wall time (MAVSDK keeps wall time;
 the vehicle runs at SPEED).
 
-Instance 20 (API link: MAVSDK listens on 14560, the vehicle sends from 14600).
+Instances 20 and 21 (API link: MAVSDK listens on 14540+N, the vehicle sends from 14580+N).
 """
 
 from __future__ import annotations
@@ -58,7 +58,8 @@ def test_mavsdk_events_report_shows_gps_failure_blocks_arming_then_clears(mavqua
 
             await failure.inject(FailureUnit.SENSOR_GPS, FailureType.OFF, 0)
             failed = await first(events.subscribe_health_and_arming_checks(),
-                                 lambda r: not r.current_mode_intention.can_arm_or_run, 15.0, "a report that cannot arm")
+                                 lambda r: not r.current_mode_intention.can_arm_or_run, 15.0,
+                                 "a report that cannot arm")
             # HOLD needs a position estimate (COM_ARM_WO_GPS is PX4's 1: the GNSS check itself is optional)
             assert _names(failed) == ["No valid global position estimate"], _names(failed)
             (problem,) = failed.current_mode_intention.problems
@@ -76,5 +77,29 @@ def test_mavsdk_events_report_shows_gps_failure_blocks_arming_then_clears(mavqua
             await action.arm()
             await first(telemetry.subscribe_armed(), bool, 10.0, "armed")
             await action.disarm()
+
+    asyncio.run(asyncio.wait_for(scenario(), 120.0))
+
+
+def test_mavsdk_events_report_names_a_low_battery_and_the_battery_component(mavquad_vehicle):
+    v = mavquad_vehicle(INSTANCE + 1, speed=SPEED, extra=["--param", "SYS_FAILURE_EN=1"])
+
+    async def scenario():
+        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(cfg) as m:
+            system = await discover(m, v.api_destination)
+            events, action, failure = EventsAsync(system), ActionAsync(system), FailureAsync(system)
+            await first(events.subscribe_health_and_arming_checks(),
+                        lambda r: r.current_mode_intention.can_arm_or_run, 30.0, "an armable report")
+            await failure.inject(FailureUnit.SYSTEM_BATTERY, FailureType.WRONG, 0)   # reads below BAT_CRIT_THR
+            low = await first(events.subscribe_health_and_arming_checks(),
+                              lambda r: not r.current_mode_intention.can_arm_or_run, 15.0, "a low battery report")
+            (problem,) = low.current_mode_intention.problems
+            assert problem.message == "Low battery" and problem.health_component == "battery"
+            assert problem.log_level.name == "CRITICAL"
+            assert _component(low, "battery").has_error and not _component(low, "gps").has_error
+            with pytest.raises(Exception):
+                await action.arm()
+            # (no recovery to test here: the vehicle's battery levels only rise, a sagging pack recovers a little)
 
     asyncio.run(asyncio.wait_for(scenario(), 120.0))

@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink import component_messages as ev
 from gcs_bridge.mavlink.component_metadata import EVENTS_PATH, metadata_for
-from gcs_bridge.mavlink.events import BUFFER_EVENTS, EventSender, decode_unknown
+from gcs_bridge.mavlink.events import EventSender, decode_unknown
 from gcs_bridge.mavlink.health_events import (
     MIN_REPORT_INTERVAL_S,
     NAV_STATE,

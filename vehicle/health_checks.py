@@ -94,6 +94,7 @@ class Check(enum.Enum):
     MISSION = CheckDef("check_mission_failure", "Mission cannot be completed", HealthComponent.SYSTEM,
                        CheckKind.ARMING_CHECK, LogLevel.ERROR,
                        "The uploaded mission is not feasible; the STATUSTEXT names the reason.")
+    # PX4 words it so (navigator's geofence); the event name is ours, in PX4's check_gf_ family
     GEOFENCE_HOME = CheckDef("check_gf_home_outside", "Geofence invalid, doesn't contain Home position",
                              HealthComponent.SYSTEM, CheckKind.ARMING_CHECK, LogLevel.ERROR,
                              "Home must lie inside the geofence in use.")

@@ -36,7 +36,7 @@ from gcs_bridge.mavlink.component_messages import (
     MAVLink_response_event_error_message,
 )
 
-BUFFER_EVENTS = 20               # PX4's EventBuffer in SITL holds 20 (mavlink_main: _event_buffer(20))
+BUFFER_EVENTS = 20               # recent events held for REQUEST_EVENT (a report is 2 + one per failing check)
 SEQUENCE_PERIOD_S = 1.0          # PX4's current_sequence_interval
 ARGUMENTS_BYTES = 40             # EVENT.arguments
 MAV_COMP_ID_ALL = 0
