@@ -272,3 +272,17 @@ def test_a_swarm_reports_each_vehicles_own_checks_and_sends_nothing_while_they_s
             r.update(snap.checks, snap.health, t / 10)
     assert [r.reports for r in reporters] == [1, 1, 1]
     assert [r.sender.latest_sequence for r in reporters] == [1, 2, 1]   # 2 events, 3 with the failing check
+
+
+def test_signed_event_frames_keep_a_valid_crc():
+    """Signing re-CRCs each frame with its message's CRC extra: the events' come from the generated dialect."""
+    from gcs_bridge.mavlink.signing import Signing
+
+    key = bytes(range(32))
+    msg = EventSender(1, 1).emit(event_id("check_battery_low"), 0x22, struct.pack("<IB", 7, 11), 1.0)
+    unsigned = msg.pack(ev.MAVLink(None, 1, 1))
+    signed = Signing(key, wall_clock=lambda: 1.7e9).sign_frames(unsigned, link_id=1)
+    reader = ev.MAVLink(None, 0, 0)
+    reader.signing.secret_key = key
+    back = reader.decode(bytearray(signed))                              # raises on a bad CRC or signature
+    assert back.get_type() == "EVENT" and back.id == msg.id and back.get_signed()

@@ -60,6 +60,7 @@ from pathlib import Path
 from fastcrc.crc16 import mcrf4xx
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs_bridge.mavlink import component_messages
 from gcs_bridge.mavlink.routing import MAGIC_V1, MAGIC_V2, SIGNATURE_LEN, frame_target
 from gcs_bridge.mavlink.signing_store import KEY_LEN, KeyStore
 
@@ -291,7 +292,8 @@ def swarm_signings(key_file: str | None, count: int) -> list[Signing]:
 
 
 def _crc_extra(msgid: int) -> bytes:
-    cls = mavlink2.mavlink_map.get(msgid)
+    """The CRC extra of a message we send: pymavlink's common, or our generated dialect (events, metadata)."""
+    cls = mavlink2.mavlink_map.get(msgid) or component_messages.mavlink_map.get(msgid)
     return bytes([cls.crc_extra]) if cls is not None else b"\x00"
 
 
