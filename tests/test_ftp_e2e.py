@@ -87,7 +87,7 @@ def test_pymavlink_mavftp_downloads_the_metadata_its_uris_name(mavquad_vehicle, 
         ftp.cmd_list(["etc/extras"])
         ftp.process_ftp_reply("ListDirectory", timeout=10)
         listed = {e.name: e.size_b for e in ftp.list_result}
-        assert set(listed) == {"component_general.json.xz", "parameters.json.xz"}
+        assert set(listed) == {"component_general.json.xz", "parameters.json.xz", "all_events.json.xz"}
 
         general_xz = mavftp_get(ftp, mftp_path(cm.uri), tmp_path / "general.json.xz")
         general_json = lzma.decompress(general_xz)

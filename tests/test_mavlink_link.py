@@ -222,24 +222,25 @@ def test_an_endpoints_streams_at_one_instant_are_one_datagram_with_a_tlog_entry_
     endpoint = VehicleEndpoint.open(Vehicle(), TelemetryContext(sysid=3), plans, tlog=tlog)
     try:
         endpoint.run_timers(0.0)                             # every stream's first slot
+        events = ["UNKNOWN_410", "UNKNOWN_410", "UNKNOWN_411"]   # the first health report, the event sequence
         for sock, rates in ((gcs, GCS_RATES_HZ), (api, ONBOARD_RATES_HZ)):
             (data,) = datagrams(sock, 1)
-            assert [m.get_type() for m in decode_all(data)] == list(rates)
+            assert [m.get_type() for m in decode_all(data)] == events + list(rates)
         counters = [link.counters for link in endpoint.links.values()]
         assert [c.datagrams_out for c in counters] == [1, 1]
-        assert sum(c.frames_out for c in counters) == len(GCS_RATES_HZ) + len(ONBOARD_RATES_HZ)
+        assert sum(c.frames_out for c in counters) == len(GCS_RATES_HZ) + len(ONBOARD_RATES_HZ) + 2 * len(events)
     finally:
         endpoint.close()                                     # closes the tlog too
         gcs.close()
         api.close()
     log = mavutil.mavlink_connection(str(tmp_path / "t.tlog"))
     kinds = []
-    for _ in range(100):                                     # bounded: 24 entries
+    for _ in range(100):                                     # bounded: 24 stream entries and 6 events
         m = log.recv_match()
         if m is None:
             break
         kinds.append(m.get_type())
-    assert kinds == list(GCS_RATES_HZ) + list(ONBOARD_RATES_HZ)
+    assert [k for k in kinds if not k.startswith("UNKNOWN_")] == list(GCS_RATES_HZ) + list(ONBOARD_RATES_HZ)
 
 
 def test_frames_built_elsewhere_take_the_links_sequence_counters_and_bundles(tmp_path):

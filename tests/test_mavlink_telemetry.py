@@ -233,6 +233,7 @@ def test_a_capped_node_sends_no_stream_faster_than_the_cap(make_snapshot):
         deadline = node.deadline()
         if deadline is not None and deadline <= now + 1e-12:
             for out in node.on_timer(now, snap):
-                sent[(out.to.link, out.message.get_type())] += 1
+                if out.to is not None:              # (EVERYONE: the events, not a stream)
+                    sent[(out.to.link, out.message.get_type())] += 1
     assert sent[("api", "ATTITUDE")] == sent[("gcs", "ATTITUDE")] == 21   # slots 0, 0.5, ..., 10 s
     assert max(sent.values()) == 21 and sent[("api", "BATTERY_STATUS")] == 6   # 0.5 Hz is under the cap

@@ -27,6 +27,7 @@ from vehicle.control import Estimate
 from vehicle.crash import CrashDetector
 from vehicle.failures import FailureInjector
 from vehicle.guidance import Guidance, YawLaw, ZLaw
+from vehicle.health_checks import CheckFailure
 from vehicle.interface import (
     Command,
     CommandResult,
@@ -46,7 +47,6 @@ from vehicle.interface import (
     Takeoff,
 )
 from vehicle.params import ParamValues
-from vehicle.health_checks import CheckFailure
 from vehicle.prearm import BATTERY_CRITICAL, POSITION_MODES, prearm_failures
 
 MIN_DELAY_S = 0.1      # PX4: COM_FAIL_ACT_T at or below this is no delay
