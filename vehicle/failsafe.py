@@ -27,6 +27,7 @@ from vehicle.control import Estimate
 from vehicle.crash import CrashDetector
 from vehicle.failures import FailureInjector
 from vehicle.guidance import Guidance, YawLaw, ZLaw
+from vehicle.health_checks import CheckFailure
 from vehicle.interface import (
     Command,
     CommandResult,
@@ -103,6 +104,7 @@ class FailsafeModes:
         self.crash = CrashDetector()
         self.gcs_lost = False
         self.prearm_ok = True
+        self.checks: tuple[CheckFailure, ...] = ()   # the failing pre-arm checks (vehicle.prearm)
         self._failsafe_flag = False
         self._failsafe_pending: DelayedAction | None = None
         self._descend = False                           # LAND without a position estimate (PX4's Descend)

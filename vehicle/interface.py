@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from vehicle.geofence import Geofence
 from vehicle.rally import RallyPoint
+
+if TYPE_CHECKING:
+    from vehicle.health_checks import CheckFailure
 
 
 class FlightMode(enum.Enum):
@@ -439,6 +443,7 @@ class Snapshot:
     mission: MissionProgress = field(default_factory=MissionProgress)   # AUTO.MISSION's progress
     home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)   # DO_SET_HOME moves it from the origin
     orbit: OrbitStatus | None = None               # while in ORBIT
+    checks: tuple[CheckFailure, ...] = ()          # the failing health and arming checks (vehicle.health_checks)
 
     @property
     def time_boot_ms(self) -> int:
