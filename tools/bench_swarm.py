@@ -5,7 +5,9 @@ simulated seconds and listens where its GCS links send (14550 for network 0,
 each further network's port), counting frames by vehicle and message from the
 MAVLink header alone (no decode, so the listener stays cheap beside the
 swarm). Prints the swarm's own summary figures (real-time factor, stalls,
-CPU of all workers), the CPU per vehicle, and per message the median rate
+CPU of all workers), the CPU per vehicle, the listener's own CPU and how the
+whole machine's CPU was spent meanwhile (user, system, softirq, idle, from
+/proc/stat), each stall as a worker told it, and per message the median rate
 across vehicles against the rate asked for.
 
     python tools/bench_swarm.py --count 1000 --rate-cap 10 --duration 60
@@ -89,6 +91,21 @@ def listen(ports: list[int], seconds: float) -> tuple[Counter, float]:
     return counts, time.monotonic() - t0
 
 
+def cpu_times() -> list[int]:
+    """The machine's CPU time so far, in clock ticks: user, nice, system, idle,
+    iowait, irq, softirq, steal (the first line of /proc/stat)."""
+    with open("/proc/stat") as f:
+        return [int(x) for x in f.readline().split()[1:9]]
+
+
+def machine_share(before: list[int], after: list[int]) -> dict[str, float]:
+    """Each kind of CPU time between two cpu_times(), as % of all of the machine's."""
+    d = [b - a for a, b in zip(before, after)]
+    total = sum(d) or 1
+    names = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+    return {name: 100.0 * x / total for name, x in zip(names, d)}
+
+
 def run(args) -> int:
     instances = range(args.instance_base, args.instance_base + args.count)
     gcs_ports = sorted({addressing(i).gcs_dest for i in instances})
@@ -113,7 +130,10 @@ def run(args) -> int:
             print("\n".join(lines))
             return 1
         t_ready = time.monotonic()
+        machine0, own0 = cpu_times(), time.process_time()
         counts, listened = listen(gcs_ports, max(1.0, args.duration - 2.0))
+        machine = machine_share(machine0, cpu_times())
+        listener_cpu = 100.0 * (time.process_time() - own0) / listened
         out, _ = proc.communicate(timeout=args.duration * 3 + 60)
         lines += out.splitlines()
     finally:
@@ -140,6 +160,8 @@ def run(args) -> int:
         "gcs_rates_hz": {name: {"median": statistics.median(rates), "asked": caps[name],
                                 "vehicles": len(rates)} for name, rates in sorted(per_msg.items())},
         "listened_s": listened, "ready_after_s": t_ready,
+        "listener_cpu_percent": listener_cpu, "machine_percent": machine,
+        "stall_lines": [line for line in lines if " behind at " in line],
     }
     if args.json:
         print(json.dumps(result))
@@ -147,6 +169,10 @@ def run(args) -> int:
     print(f"vehicles: {args.count}; heard on the GCS port(s) {gcs_ports}: {vehicles_heard}")
     print(f"real-time factor {result['realtime_factor']:.2f}, stalls {result['stalls']}, CPU of all workers "
           f"{cpu:.0f} % of one core = {result['cpu_percent_per_vehicle']:.3f} % per vehicle")
+    print(f"this listener: {listener_cpu:.0f} % of one core; the whole machine while it listened: "
+          + ", ".join(f"{k} {v:.1f} %" for k, v in machine.items() if v >= 0.05))
+    for line in result["stall_lines"]:
+        print(f"  {line}")
     print(f"GCS link streams over {listened:.1f} s wall (median across vehicles / asked):")
     for name, r in result["gcs_rates_hz"].items():
         print(f"  {name:<22} {r['median']:6.2f} / {r['asked']:5.2f} Hz  ({r['vehicles']} vehicles)")
