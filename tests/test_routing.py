@@ -15,9 +15,10 @@ from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator import mavparse
 
+from gcs_bridge.mavlink.intake import DropReason, sort_frames
 from gcs_bridge.mavlink.layout import addressing
 from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
-from gcs_bridge.mavlink.routing import TARGET_SYSTEM_OFFSET, drop_foreign_frames, frame_target
+from gcs_bridge.mavlink.routing import TARGET_SYSTEM_OFFSET, frame_target
 from gcs_bridge.mavlink.telemetry import TelemetryContext
 from vehicle.sim import Vehicle
 
@@ -39,6 +40,23 @@ GOLDEN = [
     (M.MAVLink_file_transfer_protocol_message(0, 7, 1, bytes(251)), 1),
     (M.MAVLink_manual_control_message(7, 0, 0, 500, 0, 0), 10),     # "target", not "target_system"
 ]
+
+
+def sort_for(data: bytes, sysid: int) -> tuple[bytes, list[int]]:
+    """What the intake's sort keeps of one datagram for ``sysid`` (the kept frames
+    back to back) and its drop counts by DropReason."""
+    drops = [0] * len(DropReason)
+    spans = sort_frames(data, len(data), sysid, drops)
+    return b"".join(data[a:b] for a, b in spans), drops
+
+
+def only(reason: DropReason, n: int) -> list[int]:
+    drops = [0] * len(DropReason)
+    drops[reason] = n
+    return drops
+
+
+NONE = [0] * len(DropReason)
 
 
 def frame(msg, sysid: int = 255, *, signed: bool = False, v1: bool = False) -> bytes:
@@ -68,6 +86,8 @@ def test_golden_frames_give_their_target(msg, offset):
     assert frame_target(data) == (len(data), 7)
     signed = frame(msg, signed=True)
     assert frame_target(signed) == (len(signed), 7) and len(signed) == len(data) + 13
+    for d in (data, signed):                        # the intake's sort reads the same byte
+        assert sort_for(d, 7) == (d, NONE) and sort_for(d, 1) == (b"", only(DropReason.FOREIGN, 1))
 
 
 def test_mavlink1_frames_give_their_target():
@@ -75,19 +95,20 @@ def test_mavlink1_frames_give_their_target():
                 mavlink1.MAVLink_param_set_message(7, 1, b"MPC_XY_VEL_MAX", 5.0, 9)):
         data = frame(msg, v1=True)
         assert data[0] == 0xFE and frame_target(data) == (len(data), 7)
+        assert sort_for(data, 7) == (data, NONE) and sort_for(data, 1) == (b"", only(DropReason.FOREIGN, 1))
 
 
 def test_truncated_trailing_zeros_are_a_broadcast():
     data = frame(M.MAVLink_command_long_message(0, 0, 400, 0, 1, 0, 0, 0, 0, 0, 0))
     assert data[1] == 30                            # payload cut before target_system (offset 30)
     assert frame_target(data) == (len(data), 0)
-    assert drop_foreign_frames(data, 1) == (data, 0)
+    assert sort_for(data, 1) == (data, NONE)
 
 
 def test_messages_without_a_target_pass():
     hb = frame(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
     assert frame_target(hb) == (len(hb), None)
-    assert drop_foreign_frames(hb, 1) == (hb, 0)
+    assert sort_for(hb, 1) == (hb, NONE)
 
 
 def test_several_frames_per_datagram_keep_ours_and_the_broadcasts_in_order():
@@ -96,19 +117,24 @@ def test_several_frames_per_datagram_keep_ours_and_the_broadcasts_in_order():
     broadcast = frame(M.MAVLink_param_request_list_message(0, 0))
     hb = frame(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
     other_param = frame(M.MAVLink_param_set_message(9, 1, b"X", 1.0, 9))
-    kept, dropped = drop_foreign_frames(hb + theirs + ours + other_param + broadcast, 1)
-    assert dropped == 2 and kept == hb + ours + broadcast
+    kept, drops = sort_for(hb + theirs + ours + other_param + broadcast, 1)
+    assert drops == only(DropReason.FOREIGN, 2) and kept == hb + ours + broadcast
     parser = M.MAVLink(None, 0, 0)
     assert [m.get_type() for m in parser.parse_buffer(kept)] == ["HEARTBEAT", "COMMAND_LONG", "PARAM_REQUEST_LIST"]
 
 
-def test_what_cannot_be_framed_is_left_to_the_parser():
+def test_junk_and_a_cut_tail_are_counted_apart_from_the_foreign_frames():
     theirs = frame(M.MAVLink_command_long_message(7, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
     junk = b"\x00\x01garbage"
-    assert drop_foreign_frames(junk + theirs, 1) == (junk + theirs, 0)     # no frame start: all to the parser
-    assert drop_foreign_frames(theirs + theirs[:12], 1) == (theirs[:12], 1)   # a truncated tail stays
-    assert drop_foreign_frames(theirs, 7) == (theirs, 0)
-    assert drop_foreign_frames(b"", 1) == (b"", 0)
+    both = only(DropReason.FOREIGN, 1)
+    both[DropReason.BAD_MAGIC] = 1
+    assert sort_for(junk + theirs, 1) == (b"", both)           # the sort resyncs onto the frame after junk
+    assert sort_for(junk + theirs, 7) == (theirs, only(DropReason.BAD_MAGIC, 1))
+    both = only(DropReason.FOREIGN, 1)
+    both[DropReason.BAD_LENGTH] = 1
+    assert sort_for(theirs + theirs[:12], 1) == (b"", both)     # a truncated tail is bad, not left for later
+    assert sort_for(theirs, 7) == (theirs, NONE)
+    assert sort_for(b"", 1) == (b"", NONE)
 
 
 def test_a_frame_for_another_sysid_at_vehicle_0s_port_is_dropped_undecoded_and_counted():

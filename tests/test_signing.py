@@ -1,10 +1,11 @@
 """MAVLink 2 signing (PX4 main's semantics; gcs_bridge.mavlink.signing).
 
-First the bytes and rules without sockets: signed frames from the hand-built
+First the bytes and rules, in process: signed frames from the hand-built
 framing path and from the swarm's batch path equal pymavlink's signed
 ``pack``; the screen's verdicts (unsigned, wrong key, replayed, PX4's
-allow-list, the 60 s new-stream rule); the key file (0600, atomic) and the
-timestamp (monotonic across restarts). Then real vehicles over loopback UDP
+allow-list, the 60 s new-stream rule) and what a real link on loopback lets
+through to its decoder; the key file (0600, atomic) and the timestamp
+(monotonic across restarts). Then real vehicles over loopback UDP
 with pymavlink clients using ``setup_signing``, MAVProxy's ``signing`` module,
 and a swarm with a key. Instances 640-649 belong to this module. Every wait is
 bounded in messages and wall time.
@@ -15,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import os
 import select
+import socket
 import stat
 import struct
 import time
@@ -27,6 +29,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_bridge.mavlink.framing import Framer
+from gcs_bridge.mavlink.intake import DropReason
+from gcs_bridge.mavlink.link import LinkPlan, UdpLink
 from gcs_bridge.mavlink.node import Peer
 from gcs_bridge.mavlink.outbox import StatusTextEncoder
 from gcs_bridge.mavlink.setup_signing import SetupSigningService
@@ -36,7 +40,6 @@ from gcs_bridge.mavlink.signing import (
     SetupResult,
     Signing,
     Verdict,
-    screen_datagram,
     timestamp_from_unix,
 )
 from gcs_bridge.mavlink.signing_store import KeyStore, SigningKeyError
@@ -164,52 +167,109 @@ def test_a_forged_frame_cannot_lock_a_real_stream_out():
     assert vehicle.check(arm_frame(client(KEY, link_id=42, timestamp=WALL_TS + 30))) is Verdict.SIGNED
 
 
-def test_screen_datagram_keeps_only_accepted_frames_and_drops_a_tail_it_cannot_frame():
+class LinkUnderTest:
+    """A real signing link on loopback and a peer socket that sends it datagrams:
+    what arrives goes the product's way in (``UdpLink.read``: the intake's sort
+    and its frame filter; ``take``: the signature check, then the decode)."""
+
+    def __init__(self, signing: Signing) -> None:
+        self.peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.peer.bind(("127.0.0.1", 0))
+        try:
+            self.link = UdpLink(LinkPlan("api", ("127.0.0.1", 0), self.peer.getsockname()), sysid=1,
+                                signing=signing, link_id=1)
+        except OSError:
+            self.peer.close()
+            raise
+
+    def deliver(self, *datagrams: bytes) -> list[mavlink2.MAVLink_message]:
+        """Send ``datagrams``, read them all (bounded) and decode what the link lets through."""
+        link = self.link
+        expected = link.counters.datagrams_in + len(datagrams)
+        for d in datagrams:
+            self.peer.sendto(d, link.bound)
+        for _ in range(50):
+            if link.counters.datagrams_in >= expected:
+                break
+            select.select([link.fileno()], [], [], 0.1)
+            link.read()
+        assert link.counters.datagrams_in == expected, "the datagrams did not arrive"
+        return [m for _, m in link.take(None)]
+
+    def close(self) -> None:
+        self.link.close()
+        self.peer.close()
+
+
+def signed_with(frame: bytes, key: bytes) -> bool:
+    """Whether ``frame`` carries a MAVLink 2 signature made with ``key`` (checked
+    here by hand, not by the code under test)."""
+    return (frame[0] == 0xFD and bool(frame[2] & mavlink2.MAVLINK_IFLAG_SIGNED)
+            and hashlib.sha256(key + frame[:-6]).digest()[:6] == frame[-6:])
+
+
+def test_the_link_decodes_only_accepted_frames_and_counts_each_reject_by_its_reason():
     vehicle = Signing(KEY, wall_clock=lambda: WALL_S)
     good, bad, none = client(KEY), client(OTHER_KEY, link_id=3), client(None)
     hb = mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(none)
     signed1, signed2 = arm_frame(good), arm_frame(good, arm=False)
-    datagram = arm_frame(none) + signed1 + arm_frame(bad) + hb + signed2
-    screened = screen_datagram(datagram, vehicle)
-    assert screened.data == signed1 + hb + signed2
-    assert (screened.unsigned, screened.bad_signature, screened.replayed, screened.unframed) == (1, 1, 0, 0)
-    again = screen_datagram(signed1 + signed2, vehicle)
-    assert again.data == b"" and again.replayed == 2
-    # junk, then an unsigned frame: the parser would resync onto it, so the whole tail goes
-    tail = screen_datagram(b"\x01\x02junk" + arm_frame(none), vehicle)
-    assert tail.data == b"" and tail.unframed == 1
-    fine = arm_frame(good)
-    assert screen_datagram(fine, vehicle).data is fine                    # nothing cut: the same bytes
+    link = LinkUnderTest(vehicle)
+    try:
+        c, drops = link.link.counters, link.link.intake.drops
+        got = link.deliver(arm_frame(none) + signed1 + arm_frame(bad) + hb + signed2)
+        assert [bytes(m.get_msgbuf()) for m in got] == [signed1, hb, signed2]        # in order, byte for byte
+        assert (c.unsigned_in, c.badsig_in, c.replayed_in) == (1, 1, 0)
+        assert link.deliver(signed1 + signed2) == [] and (c.unsigned_in, c.badsig_in, c.replayed_in) == (1, 1, 2)
+        # junk, then an unsigned frame: the sort resyncs onto the frame, and the filter still rejects it
+        assert link.deliver(b"\x01\x02junk" + arm_frame(none)) == []
+        assert (c.unsigned_in, drops[DropReason.BAD_MAGIC]) == (2, 1)
+        fine = arm_frame(good)
+        assert [bytes(m.get_msgbuf()) for m in link.deliver(fine)] == [fine]
+        assert drops[DropReason.REJECTED] == c.signing_rejected == 5 and c.bad_in == 1
+    finally:
+        link.close()
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.one_of(
-    st.sampled_from(["signed", "unsigned", "wrong", "heartbeat", "v1"]),
+    st.sampled_from(["signed", "unsigned", "wrong", "heartbeat", "v1", "replay"]),
     st.binary(max_size=40)), max_size=8), st.integers(min_value=0, max_value=300))
-def test_whatever_arrives_only_signed_or_allow_listed_frames_reach_the_parser(pieces, cut):
-    """Frames of every kind and junk, in any order, truncated anywhere: the screen
-    never raises, and a robust parser finds nothing in what it keeps but frames
-    signed with the key and PX4's allow-list."""
+def test_whatever_arrives_only_signed_or_allow_listed_frames_reach_the_decoder(pieces, cut):
+    """Frames of every kind and junk, in any order, truncated anywhere, into a
+    real link: nothing raises, and what it decodes is only frames signed with
+    the key (each once) and PX4's unsigned allow-list."""
     vehicle = Signing(KEY, wall_clock=lambda: WALL_S)
     good, wrong, none = client(KEY, timestamp=WALL_TS + 1), client(OTHER_KEY, link_id=7), client(None)
     cmd = mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    sent: list[bytes] = []
+
+    def signed() -> bytes:
+        sent.append(cmd.pack(good))
+        return sent[-1]
+
     make = {
-        "signed": lambda: cmd.pack(good),
+        "signed": signed,
         "unsigned": lambda: cmd.pack(none),
         "wrong": lambda: cmd.pack(wrong),
         "heartbeat": lambda: mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(none),
         "v1": lambda: cmd.pack(none, force_mavlink1=True),
+        "replay": lambda: sent[-1] if sent else b"",
     }
     data = b"".join(make[p]() if isinstance(p, str) else p for p in pieces)
     data = data[:len(data) - cut] if cut < len(data) else data
-    kept = screen_datagram(data, vehicle).data
-    parser = mavlink2.MAVLink(None, 0, 0)
-    parser.robust_parsing = True
-    for m in parser.parse_buffer(kept) or []:
-        if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN"):
+    link = LinkUnderTest(vehicle)
+    try:
+        got = link.deliver(data)
+    finally:
+        link.close()
+    signatures = []
+    for m in got:
+        buf = bytes(m.get_msgbuf())
+        if m.get_msgId() in UNSIGNED_ALLOWED and (buf[0] == 0xFE or not buf[2] & mavlink2.MAVLINK_IFLAG_SIGNED):
             continue
-        buf = m.get_msgbuf()
-        assert m.get_msgId() in UNSIGNED_ALLOWED or (buf[0] == 0xFD and buf[2] & 1), m
+        assert signed_with(buf, KEY) and m.get_signed(), m
+        signatures.append(buf[-13:])
+    assert len(set(signatures)) == len(signatures)                   # no replay got through
 
 
 # ---- the key file and SETUP_SIGNING ---------------------------------------------
