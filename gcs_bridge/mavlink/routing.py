@@ -11,15 +11,13 @@ the message. That is what the C library's message-entry table
 (``target_system_ofs``) records; :data:`TARGET_SYSTEM_OFFSET` is the same table,
 built once from pymavlink's generated dialect.
 
-:func:`drop_foreign_frames` walks the frames of one datagram (MAVLink 1 and 2,
-several per datagram, signed or not) and cuts out those addressed to another
-system. Target 0 is the broadcast and stays; so do messages without a target.
-MAVLink 2 drops trailing zero bytes from a payload, so a target beyond the
-payload's length is 0 (a broadcast). The walk trusts the length byte and checks
-no CRC: anything it cannot frame (a truncated header, bytes that do not start a
-frame) is left, with everything after it, to the parser, which resyncs and
-counts the bad bytes. A corrupted frame whose target byte names another system
-is counted as foreign rather than bad; either way it is dropped.
+:func:`frame_target` reads one frame's end and target system from its header
+and that table (MAVLink 1 and 2, signed or not); the intake's sort
+(:mod:`gcs_bridge.mavlink.intake`) uses the same table to drop the frames of
+one datagram addressed to another system before any decode. Target 0 is the
+broadcast and stays; so do messages without a target. MAVLink 2 drops trailing
+zero bytes from a payload, so a target beyond the payload's length is 0 (a
+broadcast).
 """
 
 from __future__ import annotations
@@ -107,29 +105,3 @@ def frame_target(data: bytes, start: int = 0) -> tuple[int, int | None] | None:
         return end, None
     # MAVLink 2 truncates trailing zeros: a target past the payload is 0
     return end, (data[start + header + offset] if offset < length else 0)
-
-
-def drop_foreign_frames(data: bytes, sysid: int) -> tuple[bytes, int]:
-    """``data`` without the frames addressed to a system other than ``sysid``
-    (nor 0), and how many were cut. Returns ``data`` itself when nothing is cut."""
-    n = len(data)
-    pos = 0
-    kept: bytearray | None = None
-    kept_from = 0
-    dropped = 0
-    while pos < n:
-        framed = frame_target(data, pos)
-        if framed is None:
-            break
-        end, target = framed
-        if target and target != sysid:
-            if kept is None:
-                kept = bytearray()
-            kept += data[kept_from:pos]
-            kept_from = end
-            dropped += 1
-        pos = end
-    if kept is None:
-        return data, 0
-    kept += data[kept_from:]
-    return bytes(kept), dropped

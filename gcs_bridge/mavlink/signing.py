@@ -10,8 +10,11 @@ What it means for the vehicle:
   signed and everything is accepted. An all-zero key is no key (PX4's
   ``is_enabled``).
 * **Rejected frames** -- unsigned, signed with another key, or replayed -- are
-  cut out of their datagram before any decode and before the tlog sees them
-  (:func:`screen_datagram`), and counted per reason. A frame is replayed when
+  dropped before any decode and before the tlog sees them, and counted per
+  reason: unsigned ones in the intake's sort (the link's frame filter,
+  :mod:`gcs_bridge.mavlink.intake`), signatures and replays just before the
+  decode (``UdpLink`` in :mod:`gcs_bridge.mavlink.link`, both through
+  :meth:`Signing.check`). A frame is replayed when
   its timestamp is not strictly newer than the last accepted one of its
   (link id, sysid, compid) stream, or when it opens a new stream more than
   60 s (:data:`NEW_STREAM_WINDOW`) behind the vehicle's timestamp.
@@ -22,8 +25,8 @@ What it means for the vehicle:
   and at a clean exit, and read back as a floor.
 * **SETUP_SIGNING** (:mod:`gcs_bridge.mavlink.setup_signing`) is accepted on any link,
   only for this vehicle (or broadcast), never while armed; once a key exists it
-  must itself be signed with it (the screen enforces that: it is not on the
-  allow-list). An all-zero key and timestamp turn signing off. The key file is
+  must itself be signed with it (the link's frame filter enforces that: it is
+  not on the allow-list). An all-zero key and timestamp turn signing off. The key file is
   replaced atomically with mode 0600.
 * **The key stays secret**: nothing here logs, prints or reports it;
   SETUP_SIGNING frames are not written to the tlog (the link asks
@@ -60,7 +63,7 @@ from pathlib import Path
 from fastcrc.crc16 import mcrf4xx
 from pymavlink.dialects.v20 import common as mavlink2
 
-from gcs_bridge.mavlink.routing import MAGIC_V1, MAGIC_V2, SIGNATURE_LEN, frame_target
+from gcs_bridge.mavlink.routing import MAGIC_V1, MAGIC_V2, SIGNATURE_LEN
 from gcs_bridge.mavlink.signing_store import KEY_LEN, KeyStore
 
 MAVLINK_EPOCH_UNIX_S = 1420070400          # 2015-01-01T00:00:00Z
@@ -89,7 +92,7 @@ def timestamp_from_unix(unix_s: float) -> int:
 
 
 class Verdict(enum.Enum):
-    """What the screen decided about one incoming frame."""
+    """What :meth:`Signing.check` decided about one incoming frame."""
 
     SIGNED = "signed"                # signature good, timestamp new
     ALLOWED_UNSIGNED = "allowed"     # unsigned, but on the allow-list
@@ -293,79 +296,6 @@ def swarm_signings(key_file: str | None, count: int) -> list[Signing]:
 def _crc_extra(msgid: int) -> bytes:
     cls = mavlink2.mavlink_map.get(msgid)
     return bytes([cls.crc_extra]) if cls is not None else b"\x00"
-
-
-@dataclass(frozen=True, slots=True)
-class Screened:
-    """A datagram after the signing screen: the frames that may be decoded, and
-    how many were rejected for each reason."""
-
-    data: bytes
-    unsigned: int = 0
-    bad_signature: int = 0
-    replayed: int = 0
-    unframed: int = 0      # a tail that does not frame, dropped whole (a bad frame, not a signing reject)
-
-    @property
-    def rejected(self) -> int:
-        return self.unsigned + self.bad_signature + self.replayed
-
-
-def screen_datagram(data: bytes, signing: Signing) -> Screened:
-    """Cut the frames ``signing`` rejects out of one datagram (call it only
-    while ``signing.active``). Frames are found by their length byte, as the
-    routing walk does; bytes that do not frame, and all after them, are
-    dropped whole (``unframed``): a resyncing parser must never find an
-    unchecked frame in them."""
-    n = len(data)
-    pos = 0
-    kept: bytearray | None = None
-    kept_from = 0
-    unsigned = bad_signature = replayed = 0
-    check = signing.check
-    while pos < n:
-        framed = frame_target(data, pos)
-        if framed is None:
-            break
-        end = framed[0]
-        verdict = check(data, pos, end)
-        if verdict is not Verdict.SIGNED and verdict is not Verdict.ALLOWED_UNSIGNED:
-            if verdict is Verdict.UNSIGNED:
-                unsigned += 1
-            elif verdict is Verdict.BAD_SIGNATURE:
-                bad_signature += 1
-            else:
-                replayed += 1
-            if kept is None:
-                kept = bytearray()
-            kept += data[kept_from:pos]
-            kept_from = end
-        pos = end
-    unframed = 0
-    if pos < n:
-        # bytes the walk cannot frame are dropped whole: a resyncing parser could
-        # find an unchecked frame inside them
-        unframed = 1
-        if kept is None:
-            kept = bytearray()
-        kept += data[kept_from:pos]
-        kept_from = n
-    if kept is None:
-        return Screened(data)
-    kept += data[kept_from:]
-    return Screened(bytes(kept), unsigned, bad_signature, replayed, unframed)
-
-
-def screen_into(data: bytes, signing: Signing, counters) -> tuple[bytes, int]:
-    """:func:`screen_datagram`, counted into a link's counters (``unsigned_in``,
-    ``badsig_in``, ``replayed_in``): (what may be decoded, bad tails dropped)."""
-    screened = screen_datagram(data, signing)
-    if screened.data is data:
-        return data, 0
-    counters.unsigned_in += screened.unsigned
-    counters.badsig_in += screened.bad_signature
-    counters.replayed_in += screened.replayed
-    return screened.data, screened.unframed
 
 
 def mark_signed(msg: mavlink2.MAVLink_message) -> None:
