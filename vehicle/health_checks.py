@@ -19,7 +19,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from vehicle.interface import FlightMode, Health
+from vehicle.interface import FlightMode, Health, Severity
 
 
 class HealthComponent(enum.Enum):
@@ -44,19 +44,6 @@ _LABELS = {HealthComponent.NONE: "None", HealthComponent.GPS: "GPS", HealthCompo
            HealthComponent.BATTERY: "Battery", HealthComponent.SYSTEM: "System"}
 
 
-class LogLevel(enum.IntEnum):
-    """The events' log levels (MAVLink EVENT.log_levels, PX4's events::Log)."""
-
-    EMERGENCY = 0
-    ALERT = 1
-    CRITICAL = 2
-    ERROR = 3
-    WARNING = 4
-    NOTICE = 5
-    INFO = 6
-    DEBUG = 7
-
-
 class CheckKind(enum.Enum):
     """PX4's reporter.healthFailure (the component is unhealthy) or armingCheckFailure."""
 
@@ -70,7 +57,7 @@ class CheckDef:
     message: str               # PX4's message for it
     component: HealthComponent
     kind: CheckKind
-    level: LogLevel
+    level: Severity              # the event's log level: MAVLink's severities are the events' levels
     description: str = ""
     blocks_running: bool = False   # PX4's mode requirements: the blocked modes cannot run either (clearCanRunBits)
 
@@ -79,24 +66,24 @@ class Check(enum.Enum):
     """Every check the vehicle can fail, as PX4 names and words it."""
 
     BATTERY_UNHEALTHY = CheckDef("check_battery_unhealthy", "Battery unhealthy", HealthComponent.BATTERY,
-                                 CheckKind.HEALTH, LogLevel.ERROR,
+                                 CheckKind.HEALTH, Severity.ERROR,
                                  "Make sure all batteries are connected and operational.")
     BATTERY_LOW = CheckDef("check_battery_low", "Low battery", HealthComponent.BATTERY,
-                           CheckKind.ARMING_CHECK, LogLevel.CRITICAL,
+                           CheckKind.ARMING_CHECK, Severity.CRITICAL,
                            "The battery state of charge is below the critical threshold (BAT_CRIT_THR).")
     GPS_FIX = CheckDef("check_estimator_gps_fix_too_low", "GPS fix too low", HealthComponent.GPS,
-                       CheckKind.ARMING_CHECK, LogLevel.ERROR,
+                       CheckKind.ARMING_CHECK, Severity.ERROR,
                        "No GPS: arming requires it while COM_ARM_WO_GPS is 0.")
     GLOBAL_POSITION = CheckDef("check_modes_global_pos", "No valid global position estimate", HealthComponent.SYSTEM,
-                               CheckKind.ARMING_CHECK, LogLevel.ERROR,
+                               CheckKind.ARMING_CHECK, Severity.ERROR,
                                "Position modes need a position estimate, which needs GPS.",
                                blocks_running=True)
     MISSION = CheckDef("check_mission_failure", "Mission cannot be completed", HealthComponent.SYSTEM,
-                       CheckKind.ARMING_CHECK, LogLevel.ERROR,
+                       CheckKind.ARMING_CHECK, Severity.ERROR,
                        "The uploaded mission is not feasible; the STATUSTEXT names the reason.")
     # PX4 words it so (navigator's geofence); the event name is ours, in PX4's check_gf_ family
     GEOFENCE_HOME = CheckDef("check_gf_home_outside", "Geofence invalid, doesn't contain Home position",
-                             HealthComponent.SYSTEM, CheckKind.ARMING_CHECK, LogLevel.ERROR,
+                             HealthComponent.SYSTEM, CheckKind.ARMING_CHECK, Severity.ERROR,
                              "Home must lie inside the geofence in use.")
 
     @property

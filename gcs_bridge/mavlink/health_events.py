@@ -39,12 +39,11 @@ from vehicle.health_checks import (
     CheckFailure,
     CheckKind,
     HealthComponent,
-    LogLevel,
     can_arm,
     can_run,
     unhealthy_components,
 )
-from vehicle.interface import FlightMode, Health
+from vehicle.interface import FlightMode, Health, Severity
 
 MIN_REPORT_INTERVAL_S = 2.0
 PROTOCOL_LOG_LEVELS = 0x88          # events::Log::Protocol, internal and external
@@ -94,7 +93,7 @@ def component_bits(components) -> int:
     return bits
 
 
-def log_levels(level: LogLevel) -> int:
+def log_levels(level: Severity) -> int:
     """EVENT.log_levels: internal (high nibble) as the external (low), as PX4's LogLevels(external)."""
     return (int(level) << 4) | int(level)
 
@@ -115,12 +114,12 @@ def encode_report(failures: tuple[CheckFailure, ...], health: Health) -> list[En
     for f in failures:
         spec = f.check.spec
         bit = 1 << spec.component.value
-        if spec.level <= LogLevel.ERROR:
+        if spec.level <= Severity.ERROR:
             if spec.kind is CheckKind.HEALTH:
                 health_error |= bit
             else:
                 arm_error |= bit
-        elif spec.level <= LogLevel.WARNING:
+        elif spec.level <= Severity.WARNING:
             if spec.kind is CheckKind.HEALTH:
                 health_warning |= bit
             else:
