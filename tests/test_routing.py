@@ -18,7 +18,7 @@ from pymavlink.generator import mavparse
 from gcs_bridge.mavlink.intake import DropReason, sort_frames
 from gcs_bridge.mavlink.layout import addressing
 from gcs_bridge.mavlink.link import MavlinkBridge, default_link_plans
-from gcs_bridge.mavlink.routing import TARGET_SYSTEM_OFFSET, frame_target
+from gcs_bridge.mavlink.routing import TARGET_SYSTEM_OFFSET
 from gcs_bridge.mavlink.telemetry import TelemetryContext
 from vehicle.sim import Vehicle
 
@@ -83,9 +83,8 @@ def test_golden_frames_give_their_target(msg, offset):
     assert TARGET_SYSTEM_OFFSET[msg.id] == offset
     data = frame(msg)
     assert data[10 + offset] == 7                   # the byte the table points at
-    assert frame_target(data) == (len(data), 7)
     signed = frame(msg, signed=True)
-    assert frame_target(signed) == (len(signed), 7) and len(signed) == len(data) + 13
+    assert len(signed) == len(data) + 13
     for d in (data, signed):                        # the intake's sort reads the same byte
         assert sort_for(d, 7) == (d, NONE) and sort_for(d, 1) == (b"", only(DropReason.FOREIGN, 1))
 
@@ -94,20 +93,18 @@ def test_mavlink1_frames_give_their_target():
     for msg in (mavlink1.MAVLink_command_long_message(7, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0),
                 mavlink1.MAVLink_param_set_message(7, 1, b"MPC_XY_VEL_MAX", 5.0, 9)):
         data = frame(msg, v1=True)
-        assert data[0] == 0xFE and frame_target(data) == (len(data), 7)
+        assert data[0] == 0xFE
         assert sort_for(data, 7) == (data, NONE) and sort_for(data, 1) == (b"", only(DropReason.FOREIGN, 1))
 
 
 def test_truncated_trailing_zeros_are_a_broadcast():
     data = frame(M.MAVLink_command_long_message(0, 0, 400, 0, 1, 0, 0, 0, 0, 0, 0))
     assert data[1] == 30                            # payload cut before target_system (offset 30)
-    assert frame_target(data) == (len(data), 0)
     assert sort_for(data, 1) == (data, NONE)
 
 
 def test_messages_without_a_target_pass():
     hb = frame(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
-    assert frame_target(hb) == (len(hb), None)
     assert sort_for(hb, 1) == (hb, NONE)
 
 

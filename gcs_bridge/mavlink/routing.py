@@ -11,10 +11,9 @@ the message. That is what the C library's message-entry table
 (``target_system_ofs``) records; :data:`TARGET_SYSTEM_OFFSET` is the same table,
 built once from pymavlink's generated dialect.
 
-:func:`frame_target` reads one frame's end and target system from its header
-and that table (MAVLink 1 and 2, signed or not); the intake's sort
-(:mod:`gcs_bridge.mavlink.intake`) uses the same table to drop the frames of
-one datagram addressed to another system before any decode. Target 0 is the
+The intake's sort (:mod:`gcs_bridge.mavlink.intake`) reads each frame's
+target through this table (MAVLink 1 and 2, signed or not) and drops the
+frames of a datagram addressed to another system before any decode. Target 0 is the
 broadcast and stays; so do messages without a target. MAVLink 2 drops trailing
 zero bytes from a payload, so a target beyond the payload's length is 0 (a
 broadcast).
@@ -73,35 +72,3 @@ def target_system_offsets(dialect=mavlink2) -> dict[int, int]:
 
 
 TARGET_SYSTEM_OFFSET: dict[int, int] = target_system_offsets()
-
-
-def frame_target(data: bytes, start: int = 0) -> tuple[int, int | None] | None:
-    """The frame starting at ``data[start]``: (its end, its target system, or None
-    for a message without one). None if no whole frame starts there."""
-    n = len(data)
-    magic = data[start] if start < n else -1
-    if magic == MAGIC_V2:
-        if start + HEADER_V2 > n:
-            return None
-        length = data[start + 1]
-        msgid = data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16
-        header = HEADER_V2
-        end = start + HEADER_V2 + length + CRC_LEN
-        if data[start + 2] & INCOMPAT_SIGNED:
-            end += SIGNATURE_LEN
-    elif magic == MAGIC_V1:
-        if start + HEADER_V1 > n:
-            return None
-        length = data[start + 1]
-        msgid = data[start + 5]
-        header = HEADER_V1
-        end = start + HEADER_V1 + length + CRC_LEN
-    else:
-        return None
-    if end > n:
-        return None
-    offset = TARGET_SYSTEM_OFFSET.get(msgid)
-    if offset is None:
-        return end, None
-    # MAVLink 2 truncates trailing zeros: a target past the payload is 0
-    return end, (data[start + header + offset] if offset < length else 0)
