@@ -107,6 +107,7 @@ def test_the_generated_messages_are_pymavlinks_own_output_of_the_xml(tmp_path):
                     "-o", str(out), xml.name], cwd=xml.parent, check=True, capture_output=True, timeout=120)
     assert out.read_text() == (xml.parent / "component_messages.py").read_text()
     # the CRC extras of MAVLink's C headers (MAVLINK_MSG_ID_COMPONENT_*_CRC)
+    assert component_messages.MAVLink_protocol_version_message.crc_extra == 217
     assert component_messages.MAVLink_component_information_message.crc_extra == 0
     assert component_messages.MAVLink_component_metadata_message.crc_extra == 182
     assert component_messages.MAVLink_event_message.crc_extra == 160

@@ -1,8 +1,9 @@
 <?xml version="1.0"?>
 <!--
-  COMPONENT_INFORMATION (395) and COMPONENT_METADATA (397), and the events
-  protocol's EVENT (410), CURRENT_EVENT_SEQUENCE (411), REQUEST_EVENT (412),
-  RESPONSE_EVENT_ERROR (413) with their two enums, copied field for field from
+  PROTOCOL_VERSION (300), COMPONENT_INFORMATION (395) and COMPONENT_METADATA
+  (397), and the events protocol's EVENT (410), CURRENT_EVENT_SEQUENCE (411),
+  REQUEST_EVENT (412), RESPONSE_EVENT_ERROR (413) with their two enums, copied
+  field for field from
   the MAVLink project's message_definitions/v1.0/common.xml (the pinned
   pymavlink's common dialect lacks them all). component_messages.py is
   generated from this file with pymavlink's own generator (pymavlink.tools.mavgen,
@@ -28,6 +29,14 @@
     </enum>
   </enums>
   <messages>
+    <message id="300" name="PROTOCOL_VERSION">
+      <description>Version and capability of protocol version. This message can be requested with MAV_CMD_REQUEST_MESSAGE and is used as part of the handshaking to establish which MAVLink version should be used on the network. Every node should respond to a request for PROTOCOL_VERSION to enable the handshaking. Library implementers should consider adding this into the default decoding state machine to allow the protocol core to respond directly.</description>
+      <field type="uint16_t" name="version">Currently active MAVLink version number * 100: v1.0 is 100, v2.0 is 200, etc.</field>
+      <field type="uint16_t" name="min_version">Minimum MAVLink version supported</field>
+      <field type="uint16_t" name="max_version">Maximum MAVLink version supported (set to the same value as version by default)</field>
+      <field type="uint8_t[8]" name="spec_version_hash">The first 8 bytes (not characters printed in hex!) of the git hash.</field>
+      <field type="uint8_t[8]" name="library_version_hash">The first 8 bytes (not characters printed in hex!) of the git hash.</field>
+    </message>
     <message id="395" name="COMPONENT_INFORMATION">
       <deprecated since="2022-04" replaced_by="COMPONENT_METADATA"/>
       <description>
